@@ -1,0 +1,2 @@
+name: blran
+gamma_tc: 0.0

@@ -1,0 +1,2 @@
+name: tcblran
+gamma_tc: 2.0

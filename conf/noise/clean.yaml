@@ -1,0 +1,2 @@
+name: clean
+snr_db: null

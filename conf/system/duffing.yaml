@@ -1,0 +1,2 @@
+name: duffing
+n_train: 32

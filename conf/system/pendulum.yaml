@@ -1,0 +1,2 @@
+name: pendulum
+n_train: 32

@@ -1,0 +1,2 @@
+name: vdp
+n_train: 256

@@ -1,0 +1,566 @@
+"""Classical baseline peers: DMDc, EDMDc, bilinear EDMD and persistence (numpy only).
+
+Every fit function takes one training trajectory ``y`` of shape (T, n) and inputs
+``u`` of shape (T - 1, m), ``u[k]`` being held between ``y[k]`` and ``y[k + 1]``,
+and returns a small frozen dataclass of arrays.  ``predict(model, y0, u)`` maps
+initial observations (N, n) and input sequences (N, K, m) to open-loop
+predictions (N, K + 1, n); index 0 is ``y0`` seen through the model's projection.
+
+Hyper-parameters passed as ``None`` are chosen by blocked cross-validation on the
+training trajectory only (see ``cross_validation_folds``); the chosen values and
+the cross-validated score are recorded on the fitted model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import math
+from typing import Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+RANK_GRID: tuple[int, ...] = (2, 3, 4, 6, 8)
+DEGREE_GRID: tuple[int, ...] = (1, 2, 3)
+RIDGE_GRID: tuple[float, ...] = (1e-8, 1e-6, 1e-4, 1e-2)
+N_FOLDS = 4
+CV_HORIZON = 15
+_DIVERGENCE_FACTOR = 1e6  # CV error above this times the data variance scores +inf
+
+
+# --------------------------------------------------------------------------- models
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DMDcModel:
+    """DMDc in a POD basis: ``z = basis.T y``, ``z+ = A z + B u``, ``y = basis z``.
+
+    Fields: basis (n, r), A (r, r), B (r, m), rank, ridge, cv_mse (nan if not CV).
+    """
+
+    basis: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    rank: int
+    ridge: float
+    cv_mse: float = math.nan
+
+    @property
+    def n_channels(self) -> int:
+        return self.basis.shape[0]
+
+    @property
+    def n_inputs(self) -> int:
+        return self.B.shape[1]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EDMDcModel:
+    """EDMDc: ``z = (y - mean) @ basis / scale``, ``psi = dict(z)``, ``psi+ = A psi + B u``.
+
+    Fields: mean (n,), basis (n, r), scale, A (p, p), B (p, m), rank, degree,
+    ridge, relift, cv_mse.  ``p = comb(rank + degree, degree)``; psi[0] == 1,
+    psi[1:1 + rank] == z.
+    """
+
+    mean: np.ndarray
+    basis: np.ndarray
+    scale: float
+    A: np.ndarray
+    B: np.ndarray
+    rank: int
+    degree: int
+    ridge: float
+    relift: bool = False
+    cv_mse: float = math.nan
+
+    @property
+    def n_channels(self) -> int:
+        return self.basis.shape[0]
+
+    @property
+    def n_inputs(self) -> int:
+        return self.B.shape[1]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BilinearEDMDModel:
+    """Koopman bilinear EDMD: ``psi+ = A psi + sum_i u_i B[i] psi`` (same lift as EDMDc).
+
+    Fields: mean (n,), basis (n, r), scale, A (p, p), B (m, p, p), rank, degree,
+    ridge, relift, cv_mse.
+    """
+
+    mean: np.ndarray
+    basis: np.ndarray
+    scale: float
+    A: np.ndarray
+    B: np.ndarray
+    rank: int
+    degree: int
+    ridge: float
+    relift: bool = False
+    cv_mse: float = math.nan
+
+    @property
+    def n_channels(self) -> int:
+        return self.basis.shape[0]
+
+    @property
+    def n_inputs(self) -> int:
+        return self.B.shape[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class PersistenceModel:
+    """Predicts ``y_k = y0`` for every step k."""
+
+    n_channels: int
+    n_inputs: int
+
+
+Model = DMDcModel | EDMDcModel | BilinearEDMDModel | PersistenceModel
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_finite(name: str, a: np.ndarray) -> None:
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains non-finite values (nan or inf)")
+
+
+def _as_training(y, u) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a training pair: y (T, n) with T >= 2, u (T - 1, m) with m >= 1."""
+    y = np.asarray(y, dtype=float)
+    u = np.asarray(u, dtype=float)
+    if y.ndim != 2 or y.shape[0] < 2 or y.shape[1] < 1:
+        raise ValueError(f"y must have shape (T, n) with T >= 2, n >= 1; got {y.shape}")
+    if u.ndim != 2 or u.shape[1] < 1:
+        raise ValueError(f"u must have shape (T - 1, m) with m >= 1; got {u.shape}")
+    if u.shape[0] != y.shape[0] - 1:
+        raise ValueError(
+            f"len(u) must equal len(y) - 1 = {y.shape[0] - 1}; got u.shape={u.shape}"
+        )
+    _check_finite("y", y)
+    _check_finite("u", u)
+    return y, u
+
+
+def _as_test(model: Model, y0, u) -> tuple[np.ndarray, np.ndarray]:
+    """Validate test inputs: y0 (N, n), u (N, K, m) matching the model."""
+    y0 = np.asarray(y0, dtype=float)
+    u = np.asarray(u, dtype=float)
+    n, m = model.n_channels, model.n_inputs
+    if y0.ndim != 2 or y0.shape[1] != n:
+        raise ValueError(f"y0 must have shape (N, {n}); got {y0.shape}")
+    if u.ndim != 3 or u.shape[0] != y0.shape[0] or u.shape[2] != m:
+        raise ValueError(f"u must have shape ({y0.shape[0]}, K, {m}); got {u.shape}")
+    _check_finite("y0", y0)
+    _check_finite("u", u)
+    return y0, u
+
+
+def _check_rank(rank, max_rank: int) -> int:
+    if isinstance(rank, bool) or not isinstance(rank, (int, np.integer)):
+        raise ValueError(f"rank must be an int or None; got {rank!r}")
+    if not 1 <= rank <= max_rank:
+        raise ValueError(f"rank must lie in [1, {max_rank}] (min(T, n)); got {rank}")
+    return int(rank)
+
+
+def _check_degree(degree) -> int:
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+        raise ValueError(f"degree must be an int >= 1 or None; got {degree!r}")
+    return int(degree)
+
+
+def _check_ridge(ridge) -> float:
+    try:
+        value = float(ridge)
+    except (TypeError, ValueError):
+        raise ValueError(f"ridge must be a float >= 0 or None; got {ridge!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"ridge must be a finite float >= 0 or None; got {ridge!r}")
+    return value
+
+
+# --------------------------------------------------------------------------- numerics
+
+
+def _pca(y_TxN: np.ndarray, centered: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    """Mean (n,), left singular vectors of the snapshots (n, min(T, n)), RMS scale."""
+    mean = y_TxN.mean(axis=0) if centered else np.zeros(y_TxN.shape[1])
+    _, s, vt = np.linalg.svd(y_TxN - mean, full_matrices=False)
+    scale = float(s[0] / math.sqrt(y_TxN.shape[0])) if s.size and s[0] > 0 else 1.0
+    return mean, vt.T, scale
+
+
+def _svd(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    u, s, vt = np.linalg.svd(x, full_matrices=False)
+    tol = (s[0] if s.size else 0.0) * max(x.shape) * np.finfo(float).eps
+    return u, s, vt, tol
+
+
+def _ridge_solve(factors, target: np.ndarray, ridge: float) -> np.ndarray:
+    """W minimising |X W - target|^2 + ridge * s_max(X)^2 |W|^2 (min-norm if ridge == 0)."""
+    u, s, vt, tol = factors
+    if s.size == 0 or s[0] == 0:
+        return np.zeros((vt.shape[1], target.shape[1]))
+    if ridge > 0:
+        f = s / (s**2 + ridge * s[0] ** 2)
+    else:
+        f = np.divide(1.0, s, out=np.zeros_like(s), where=s > tol)
+    return vt.T @ (f[:, None] * (u.T @ target))
+
+
+def n_dictionary_terms(rank: int, degree: int) -> int:
+    """Number of monomials of ``rank`` variables up to ``degree`` (constant included)."""
+    return math.comb(rank + degree, degree)
+
+
+@functools.lru_cache(maxsize=None)
+def _dictionary_plan(rank: int, degree: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """For each degree d >= 2: (index of the parent in the degree d-1 block, variable)."""
+    prev = list(itertools.combinations_with_replacement(range(rank), 1))
+    plan = []
+    for d in range(2, degree + 1):
+        index = {t: j for j, t in enumerate(prev)}
+        cur = list(itertools.combinations_with_replacement(range(rank), d))
+        parents = np.array([index[t[:-1]] for t in cur], dtype=np.intp)
+        variables = np.array([t[-1] for t in cur], dtype=np.intp)
+        plan.append((parents, variables))
+        prev = cur
+    return tuple(plan)
+
+
+def monomial_dictionary(z_NxR: np.ndarray, degree: int) -> np.ndarray:
+    """All monomials of z up to ``degree``: (N, p) = [1, z, degree-2 terms, ...]."""
+    z = np.asarray(z_NxR, dtype=float)
+    blocks = [np.ones((z.shape[0], 1)), z]
+    cur = z
+    for parents, variables in _dictionary_plan(z.shape[1], degree):
+        cur = cur[:, parents] * z[:, variables]
+        blocks.append(cur)
+    return np.concatenate(blocks, axis=1)
+
+
+# --------------------------------------------------------------------------- predict
+
+
+def _predict_dmdc(model: DMDcModel, y0: np.ndarray, u: np.ndarray) -> np.ndarray:
+    z = y0 @ model.basis
+    zs = [z]
+    for k in range(u.shape[1]):
+        z = z @ model.A.T + u[:, k] @ model.B.T
+        zs.append(z)
+    return np.stack(zs, axis=1) @ model.basis.T
+
+
+def _predict_edmd(model: EDMDcModel | BilinearEDMDModel, y0, u) -> np.ndarray:
+    r, p = model.rank, model.A.shape[0]
+    bilinear = isinstance(model, BilinearEDMDModel)
+    if bilinear:  # b_stack[q, i * p + j] = B[i, j, q]
+        b_stack = model.B.transpose(2, 0, 1).reshape(p, -1)
+    z = (y0 - model.mean) @ model.basis / model.scale
+    psi = monomial_dictionary(z, model.degree)
+    zs = [z]
+    for k in range(u.shape[1]):
+        uk = u[:, k]
+        nxt = psi @ model.A.T
+        if bilinear:
+            nxt = nxt + np.einsum("nm,nmp->np", uk, (psi @ b_stack).reshape(-1, uk.shape[1], p))
+        else:
+            nxt = nxt + uk @ model.B.T
+        z = nxt[:, 1 : 1 + r]
+        psi = monomial_dictionary(z, model.degree) if model.relift else nxt
+        zs.append(z)
+    return model.mean + (np.stack(zs, axis=1) @ model.basis.T) * model.scale
+
+
+def _predict_persistence(model: PersistenceModel, y0, u) -> np.ndarray:
+    return np.repeat(y0[:, None, :], u.shape[1] + 1, axis=1)
+
+
+_PREDICTORS: Mapping[type, Callable] = {
+    DMDcModel: _predict_dmdc,
+    EDMDcModel: _predict_edmd,
+    BilinearEDMDModel: _predict_edmd,
+    PersistenceModel: _predict_persistence,
+}
+
+
+def predict(model: Model, y0_NxN, u_NxKxM) -> np.ndarray:
+    """Open-loop prediction of any peer.
+
+    Args:
+      model: a fitted peer (DMDcModel, EDMDcModel, BilinearEDMDModel, PersistenceModel).
+      y0_NxN: initial observations (N, n).
+      u_NxKxM: input sequences (N, K, m).
+    Returns:
+      (N, K + 1, n) predictions; index 0 is y0 through the model's projection.
+    """
+    predictor = _PREDICTORS.get(type(model))
+    if predictor is None:
+        raise TypeError(f"model must be one of {[t.__name__ for t in _PREDICTORS]}; got {type(model)}")
+    y0, u = _as_test(model, y0_NxN, u_NxKxM)
+    return predictor(model, y0, u)
+
+
+def dmdc_operators(model: DMDcModel) -> tuple[np.ndarray, np.ndarray]:
+    """Full-space DMDc operators: A (n, n) = basis A basis.T and B (n, m) = basis B."""
+    return model.basis @ model.A @ model.basis.T, model.basis @ model.B
+
+
+# --------------------------------------------------------------------------- fit cores
+
+
+def _dmdc_models(basis, yk, uk, yk1, ridges: Sequence[float], rank: int) -> list[DMDcModel]:
+    """Fit reduced A, B on transitions (yk, uk) -> yk1 for every ridge."""
+    z, z1 = yk @ basis, yk1 @ basis
+    factors = _svd(np.concatenate([z, uk], axis=1))
+    models = []
+    for ridge in ridges:
+        w = _ridge_solve(factors, z1, ridge)
+        models.append(
+            DMDcModel(basis=_readonly(basis), A=_readonly(w[:rank].T), B=_readonly(w[rank:].T),
+                      rank=rank, ridge=float(ridge))
+        )
+    return models
+
+
+def _edmd_models(mean, basis, scale, yk, uk, yk1, *, rank, degree, ridges, bilinear, relift):
+    """Fit the lifted (bilinear) dynamics on transitions for every ridge."""
+    psi = monomial_dictionary((yk - mean) @ basis / scale, degree)
+    target = monomial_dictionary((yk1 - mean) @ basis / scale, degree)[:, 1:]
+    p, m = psi.shape[1], uk.shape[1]
+    if bilinear:
+        uu = np.concatenate([np.ones((uk.shape[0], 1)), uk], axis=1)
+        x = (uu[:, :, None] * psi[:, None, :]).reshape(psi.shape[0], -1)
+    else:
+        x = np.concatenate([psi, uk], axis=1)
+    factors = _svd(x)
+    models = []
+    for ridge in ridges:
+        w = _ridge_solve(factors, target, ridge)
+        a = np.zeros((p, p))
+        a[0, 0] = 1.0
+        a[1:] = w[:p].T
+        common = dict(mean=_readonly(mean), basis=_readonly(basis), scale=float(scale),
+                      rank=rank, degree=degree, ridge=float(ridge), relift=bool(relift))
+        if bilinear:
+            b = np.zeros((m, p, p))
+            for i in range(m):
+                b[i, 1:] = w[p * (i + 1) : p * (i + 2)].T
+            models.append(BilinearEDMDModel(A=_readonly(a), B=_readonly(b), **common))
+        else:
+            b = np.zeros((p, m))
+            b[1:] = w[p:].T
+            models.append(EDMDcModel(A=_readonly(a), B=_readonly(b), **common))
+    return models
+
+
+def _n_regressors(rank: int, degree: int, m: int, bilinear: bool) -> int:
+    p = n_dictionary_terms(rank, degree)
+    return p * (m + 1) if bilinear else p + m
+
+
+# --------------------------------------------------------------------------- CV
+
+
+@dataclasses.dataclass(frozen=True)
+class _Fold:
+    train_samples: np.ndarray  # sample indices outside the held-out block
+    transitions: np.ndarray  # k with y[k], y[k+1] both outside the held-out block
+    starts: np.ndarray  # held-out rollout starts
+    horizon: int
+
+
+def cross_validation_folds(T: int, n_folds: int = N_FOLDS, horizon: int = CV_HORIZON) -> list[_Fold]:
+    """Contiguous held-out blocks of a length-T trajectory.
+
+    Training transitions are those with both ends outside the held-out block; the
+    held-out block is scored by rollouts of ``min(horizon, len(block) // 2)`` steps
+    from every start that keeps the rollout inside the block.
+    """
+    n_folds = min(n_folds, T // 4)
+    if n_folds < 2:
+        raise ValueError(
+            f"y: cross-validation needs T >= 8 samples; got T={T} (pass rank/degree/ridge explicitly)"
+        )
+    edges = np.linspace(0, T, n_folds + 1).round().astype(int)
+    k = np.arange(T - 1)
+    folds = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        h = int(min(horizon, max(1, (b - a) // 2)))
+        folds.append(
+            _Fold(
+                train_samples=np.concatenate([np.arange(a), np.arange(b, T)]),
+                transitions=k[(k + 1 < a) | (k >= b)],
+                starts=np.arange(a, b - h),
+                horizon=h,
+            )
+        )
+    return folds
+
+
+def _fold_mse(model: Model, y: np.ndarray, u: np.ndarray, fold: _Fold, limit: float) -> float:
+    steps = np.arange(fold.horizon)
+    idx = fold.starts[:, None] + steps
+    truth = y[np.concatenate([idx, idx[:, -1:] + 1], axis=1)]
+    with np.errstate(all="ignore"):
+        pred = predict(model, y[fold.starts], u[idx])
+        mse = float(np.mean((pred - truth) ** 2))
+    return mse if math.isfinite(mse) and mse <= limit else math.inf
+
+
+def _rank_grid(y: np.ndarray, folds: list[_Fold], rank) -> list[int]:
+    if rank is not None:
+        return [_check_rank(rank, min(y.shape))]
+    cap = min(y.shape[1], y.shape[0] - 1, min(len(f.train_samples) for f in folds) - 1)
+    cap = max(cap, 1)
+    return [r for r in RANK_GRID if r <= cap] or [cap]
+
+
+def _select(scores: dict) -> tuple:
+    """Best config (first in grid order on ties) and its mean fold score."""
+    keys = list(scores)
+    means = [float(np.mean(scores[k])) for k in keys]
+    best = int(np.argmin(means))
+    return keys[best], means[best]
+
+
+def _cv_dmdc(y, u, ranks, ridges):
+    folds = cross_validation_folds(y.shape[0])
+    limit = _DIVERGENCE_FACTOR * (float(np.mean((y - y.mean(0)) ** 2)) + 1e-300)
+    scores: dict = {(r, rd): [] for r in ranks for rd in ridges}
+    for fold in folds:
+        _, v, _ = _pca(y[fold.train_samples], centered=False)
+        t = fold.transitions
+        for r in ranks:
+            if r > v.shape[1]:
+                for rd in ridges:
+                    scores[(r, rd)].append(math.inf)
+                continue
+            for rd, model in zip(ridges, _dmdc_models(v[:, :r], y[t], u[t], y[t + 1], ridges, r)):
+                scores[(r, rd)].append(_fold_mse(model, y, u, fold, limit))
+    return _select(scores)
+
+
+def _cv_edmd(y, u, ranks, degrees, ridges, *, bilinear, relift):
+    folds = cross_validation_folds(y.shape[0])
+    limit = _DIVERGENCE_FACTOR * (float(np.mean((y - y.mean(0)) ** 2)) + 1e-300)
+    m = u.shape[1]
+    n_train = min(len(f.transitions) for f in folds)
+    configs = [(r, d) for r in ranks for d in degrees
+               if _n_regressors(r, d, m, bilinear) <= n_train]
+    if not configs:
+        configs = [(min(ranks), min(degrees))]
+    scores: dict = {(r, d, rd): [] for r, d in configs for rd in ridges}
+    for fold in folds:
+        mean, v, scale = _pca(y[fold.train_samples], centered=True)
+        t = fold.transitions
+        for r, d in configs:
+            if r > v.shape[1]:
+                for rd in ridges:
+                    scores[(r, d, rd)].append(math.inf)
+                continue
+            models = _edmd_models(mean, v[:, :r], scale, y[t], u[t], y[t + 1], rank=r, degree=d,
+                                  ridges=ridges, bilinear=bilinear, relift=relift)
+            for rd, model in zip(ridges, models):
+                scores[(r, d, rd)].append(_fold_mse(model, y, u, fold, limit))
+    return _select(scores)
+
+
+# --------------------------------------------------------------------------- public fits
+
+
+def fit_dmdc(y_TxN, u_Tm1xM, *, rank: int | None = None, ridge: float | None = 0.0) -> DMDcModel:
+    """Fit DMDc ``z+ = A z + B u`` in the top-``rank`` POD basis of y (uncentered).
+
+    Args:
+      y_TxN: training observations (T, n).
+      u_Tm1xM: inputs (T - 1, m).
+      rank: POD rank in [1, min(T, n)]; None -> blocked CV over RANK_GRID.
+      ridge: ridge relative to the largest squared singular value of the
+        regressor; 0 -> minimum-norm least squares; None -> CV over RIDGE_GRID.
+    """
+    y, u = _as_training(y_TxN, u_Tm1xM)
+    cv_mse = math.nan
+    if rank is not None:
+        rank = _check_rank(rank, min(y.shape))
+    if ridge is not None:
+        ridge = _check_ridge(ridge)
+    if rank is None or ridge is None:
+        ranks = _rank_grid(y, cross_validation_folds(y.shape[0]), rank)
+        ridges = list(RIDGE_GRID) if ridge is None else [ridge]
+        (rank, ridge), cv_mse = _cv_dmdc(y, u, ranks, ridges)
+    _, v, _ = _pca(y, centered=False)
+    (model,) = _dmdc_models(v[:, :rank], y[:-1], u, y[1:], [ridge], rank)
+    return dataclasses.replace(model, cv_mse=cv_mse)
+
+
+def _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear):
+    y, u = _as_training(y_TxN, u_Tm1xM)
+    cv_mse = math.nan
+    if rank is not None:
+        rank = _check_rank(rank, min(y.shape))
+    if degree is not None:
+        degree = _check_degree(degree)
+    if ridge is not None:
+        ridge = _check_ridge(ridge)
+    if rank is None or degree is None or ridge is None:
+        ranks = _rank_grid(y, cross_validation_folds(y.shape[0]), rank)
+        degrees = list(DEGREE_GRID) if degree is None else [degree]
+        ridges = list(RIDGE_GRID) if ridge is None else [ridge]
+        (rank, degree, ridge), cv_mse = _cv_edmd(
+            y, u, ranks, degrees, ridges, bilinear=bilinear, relift=relift
+        )
+    mean, v, scale = _pca(y, centered=True)
+    (model,) = _edmd_models(mean, v[:, :rank], scale, y[:-1], u, y[1:], rank=rank,
+                            degree=degree, ridges=[ridge], bilinear=bilinear, relift=relift)
+    return dataclasses.replace(model, cv_mse=cv_mse)
+
+
+def fit_edmdc(y_TxN, u_Tm1xM, *, rank: int | None = None, degree: int | None = None,
+              ridge: float | None = None, relift: bool = False) -> EDMDcModel:
+    """Fit EDMDc ``psi+ = A psi + B u`` on monomials of the centered PCA coordinates.
+
+    Args:
+      y_TxN: training observations (T, n).
+      u_Tm1xM: inputs (T - 1, m).
+      rank: PCA rank in [1, min(T, n)]; None -> CV over RANK_GRID.
+      degree: maximal monomial degree >= 1; None -> CV over DEGREE_GRID.
+      ridge: relative ridge >= 0 (see fit_dmdc); None -> CV over RIDGE_GRID.
+      relift: re-lift the predicted reduced state through the dictionary each step.
+    """
+    return _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear=False)
+
+
+def fit_bilinear_edmd(y_TxN, u_Tm1xM, *, rank: int | None = None, degree: int | None = None,
+                      ridge: float | None = None, relift: bool = False) -> BilinearEDMDModel:
+    """Fit Koopman bilinear EDMD ``psi+ = A psi + sum_i u_i B_i psi`` (args as fit_edmdc)."""
+    return _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear=True)
+
+
+def fit_persistence(y_TxN, u_Tm1xM) -> PersistenceModel:
+    """Fit the persistence peer ``y_k = y0`` (only the shapes are used)."""
+    y, u = _as_training(y_TxN, u_Tm1xM)
+    return PersistenceModel(n_channels=y.shape[1], n_inputs=u.shape[1])
+
+
+PEERS: Mapping[str, Callable[[np.ndarray, np.ndarray], Model]] = {
+    "dmdc": fit_dmdc,
+    "edmdc": fit_edmdc,
+    "bilinear_edmd": fit_bilinear_edmd,
+    "edmdc_relift": functools.partial(fit_edmdc, relift=True),
+    "bilinear_edmd_relift": functools.partial(fit_bilinear_edmd, relift=True),
+    "persistence": fit_persistence,
+}

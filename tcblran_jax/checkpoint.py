@@ -1,0 +1,75 @@
+"""Orbax checkpoints of the stacked training state, and atomic writes of result files."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+def write_atomic(path: str, text: str) -> None:
+    """Write `text` to `path` through a temporary file and a rename: never half-written."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json_atomic(path: str, obj: Any) -> None:
+    write_atomic(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")
+
+
+class Checkpoints:
+    """An orbax `CheckpointManager` keyed by epoch, holding `{"state", "meta"}`.
+
+    Saves are synchronous, so a finished save is complete on disk; orbax writes each step to a
+    temporary directory and renames it, so a killed save leaves nothing that `latest` returns.
+    """
+
+    def __init__(self, directory: str, max_to_keep: int | None = 2):
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep, enable_async_checkpointing=False, cleanup_tmp_directories=True
+        )
+        self._manager = ocp.CheckpointManager(os.path.abspath(directory), options=options)
+
+    def save(self, epoch: int, state: Any, meta: dict) -> None:
+        state = jax.tree.map(np.asarray, state)
+        self._manager.save(
+            epoch,
+            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
+        self._manager.wait_until_finished()
+
+    def latest_epoch(self) -> int | None:
+        return self._manager.latest_step()
+
+    def all_epochs(self) -> list[int]:
+        return list(self._manager.all_steps())
+
+    def restore(self, epoch: int, like: Any) -> tuple[Any, dict]:
+        """Restore the state saved at `epoch` into the structure (and dtypes) of `like`."""
+        abstract = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), like)
+        out = self._manager.restore(
+            epoch,
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+        )
+        state = jax.tree.map(lambda ref, x: np.asarray(x, dtype=np.asarray(ref).dtype), like, out["state"])
+        return state, dict(out["meta"])
+
+    def close(self) -> None:
+        self._manager.close()

@@ -1,0 +1,173 @@
+"""Typed configuration: dataclass schemas for Hydra and the checks run before any compute."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import field
+from typing import Any, Optional
+
+from omegaconf import DictConfig, OmegaConf
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run, naming the field and what is allowed."""
+
+
+@dataclasses.dataclass
+class SystemConfig:
+    name: str = "pendulum"
+    _target_: Optional[str] = None  # "module.factory" returning a ControlAffineSystem
+    params: dict[str, float] = field(default_factory=dict)
+    dt: float = 0.1
+    num_samples: int = 2200
+    x0: list[float] = field(default_factory=lambda: [0.8, 0.0])
+    u_max: float = 0.15
+    hold: int = 1
+    n_train: Optional[int] = 32  # from_file: None uses the whole file
+    lift_dim: int = 64
+
+
+@dataclasses.dataclass
+class NoiseConfig:
+    name: str = "clean"
+    snr_db: Optional[float] = None  # None: clean
+
+
+@dataclasses.dataclass
+class DataConfig:
+    seed: int = 0
+    path: Optional[str] = None  # system=from_file
+    per_channel_scaling: bool = False
+    num_eval: int = 30
+    eval_steps: int = 250  # states per evaluation trajectory, x_0 ... x_{K-1}
+    eval_ics: str = "dataset_tail"  # or "window_tail"
+    split: str = "test"  # or "validation"
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    name: str = "tcblran"
+    latent_dim: int = 12
+    hidden: int = 128
+    depth: int = 2  # hidden layers per encoder / decoder
+    discretization: str = "euler"  # or "expm"
+    a_scale: float = 0.99
+    b_init_std: float = 0.01
+    k_m: int = 12
+    k_tm: int = 2
+    gamma_id: float = 1.0
+    gamma_fwd: float = 1.0
+    gamma_tc: float = 2.0
+    tc_start_epoch: int = 0
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    seeds: int = 10
+    seed: int = 0  # model seeds are derived from this root
+    epochs: int = 600
+    batch_size: int = 32
+    lr: float = 0.01
+    lr_decay: float = 0.5
+    decay_epochs: list[int] = field(default_factory=lambda: [30, 100, 200, 400])
+    weight_decay: float = 0.1
+    grad_clip: float = 0.05
+    checkpoint_every: int = 100  # epochs per compiled chunk and per checkpoint
+    resume: bool = False
+    devices: Optional[int] = None  # None: every local device that divides the seed count
+    log_every: int = 50
+
+
+@dataclasses.dataclass
+class Config:
+    system: SystemConfig = field(default_factory=SystemConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    table: dict[str, Any] = field(default_factory=dict)  # the Table I column that was applied
+    out_dir: Optional[str] = None  # None: the Hydra run directory
+    debug: bool = False
+
+
+def register() -> None:
+    """Register the schema so that `conf/config.yaml` composes onto it."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="schema", node=Config)
+
+
+def to_config(cfg: DictConfig | Config | dict) -> Config:
+    """A typed `Config` from a Hydra/OmegaConf config; a misspelt key or a wrong type fails here."""
+    if isinstance(cfg, Config):
+        return cfg
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(Config), cfg)
+    except Exception as err:  # omegaconf's own errors name the key
+        raise ConfigError(f"invalid configuration: {err}") from None
+    return OmegaConf.to_object(merged)
+
+
+_CHOICES = {
+    "model.discretization": ("euler", "expm"),
+    "data.eval_ics": ("dataset_tail", "window_tail"),
+    "data.split": ("test", "validation"),
+}
+
+
+def _get(cfg: Config, dotted: str):
+    obj = cfg
+    for part in dotted.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def validate(cfg: Config) -> Config:
+    """Semantic checks, run before any data is simulated or any model compiled."""
+    from tcblran_jax.systems import SYSTEMS
+
+    s, m, t, d = cfg.system, cfg.model, cfg.train, cfg.data
+
+    def need(ok: bool, msg: str):
+        if not ok:
+            raise ConfigError(msg)
+
+    for key, allowed in _CHOICES.items():
+        need(_get(cfg, key) in allowed, f"{key}={_get(cfg, key)!r}; allowed: {list(allowed)}")
+    if s.name == "from_file":
+        need(bool(d.path), "system=from_file needs data.path=FILE.npz")
+    else:
+        need(s.name in SYSTEMS or bool(s._target_), f"system.name={s.name!r}; allowed: {sorted(SYSTEMS) + ['from_file']} or a system._target_")
+        need(s.n_train is not None and 2 <= s.n_train <= s.num_samples,
+             f"system.n_train={s.n_train} must lie in [2, system.num_samples={s.num_samples}]")
+        need(s.dt > 0, f"system.dt={s.dt} must be > 0")
+        need(s.u_max >= 0, f"system.u_max={s.u_max} must be >= 0")
+        need(s.hold >= 1, f"system.hold={s.hold} must be >= 1")
+        need(s.lift_dim >= len(s.x0), f"system.lift_dim={s.lift_dim} must be >= the state dimension {len(s.x0)}")
+        need(d.num_eval >= 1 and d.num_eval <= s.num_samples, f"data.num_eval={d.num_eval} must lie in [1, {s.num_samples}]")
+    need(d.eval_steps >= 2, f"data.eval_steps={d.eval_steps} must be >= 2")
+    need(t.epochs >= 1, f"train.epochs={t.epochs} must be >= 1")
+    need(t.seeds >= 1, f"train.seeds={t.seeds} must be >= 1")
+    need(t.lr > 0, f"train.lr={t.lr} must be > 0")
+    need(0 < t.lr_decay, f"train.lr_decay={t.lr_decay} must be > 0")
+    need(t.weight_decay >= 0, f"train.weight_decay={t.weight_decay} must be >= 0")
+    need(t.grad_clip > 0, f"train.grad_clip={t.grad_clip} must be > 0")
+    need(t.batch_size >= 1, f"train.batch_size={t.batch_size} must be >= 1")
+    need(t.checkpoint_every >= 1, f"train.checkpoint_every={t.checkpoint_every} must be >= 1")
+    need(list(t.decay_epochs) == sorted(t.decay_epochs) and len(set(t.decay_epochs)) == len(t.decay_epochs),
+         f"train.decay_epochs={list(t.decay_epochs)} must be strictly increasing")
+    need(all(e >= 0 for e in t.decay_epochs), f"train.decay_epochs={list(t.decay_epochs)} must be >= 0")
+    need(t.devices is None or t.devices >= 1, f"train.devices={t.devices} must be >= 1 or null")
+    need(m.latent_dim >= 1 and m.hidden >= 1 and m.depth >= 0, "model.latent_dim, model.hidden must be >= 1 and model.depth >= 0")
+    need(m.k_m >= 1, f"model.k_m={m.k_m} must be >= 1")
+    need(m.k_tm >= 1, f"model.k_tm={m.k_tm} must be >= 1 (1 switches the consistency term off)")
+    for g in ("gamma_id", "gamma_fwd", "gamma_tc"):
+        need(getattr(m, g) >= 0, f"model.{g}={getattr(m, g)} must be >= 0")
+    need(cfg.noise.snr_db is None or cfg.noise.snr_db == cfg.noise.snr_db, "noise.snr_db must be a number or null")
+    if s.name != "from_file" or s.n_train is not None:
+        n_train = s.n_train
+        need(t.batch_size <= n_train, f"train.batch_size={t.batch_size} exceeds the training window system.n_train={n_train}")
+        horizon = max(m.k_m, m.k_tm)
+        need(horizon < n_train, f"model.k_m/k_tm horizon {horizon} must be < the training window system.n_train={n_train}")
+        need(m.k_tm <= t.batch_size, f"model.k_tm={m.k_tm} must be <= train.batch_size={t.batch_size}")
+    return cfg

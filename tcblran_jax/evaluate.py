@@ -1,0 +1,90 @@
+"""The paper's metric: time-averaged relative error in the original coordinates (SPEC section 5)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tcblran_jax import model as model_lib
+from tcblran_jax.data import Dataset, Scaler
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _rollout_seeds(spec, params, y0, u):
+    per_ic = jax.vmap(functools.partial(model_lib.rollout, spec), in_axes=(None, 0, 0))
+    return jax.vmap(per_ic, in_axes=(0, None, None))(params, y0, u)
+
+
+def predict(spec: model_lib.ModelSpec, params, scaler: Scaler, y0: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Raw `y0 (N, n)` under `u (N, K, m)` -> raw predictions `(S, N, K+1, n)` for stacked params."""
+    y0_scaled = jnp.asarray(scaler.scale(np.asarray(y0, np.float64)), jnp.float32)
+    y_scaled = _rollout_seeds(spec, params, y0_scaled, jnp.asarray(u, jnp.float32))
+    return scaler.unscale(np.asarray(y_scaled, np.float64))
+
+
+def relative_error_vs_time(x_hat: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """`||x_hat_k - x_k|| / ||x_k||` over the last axis; non-finite predictions give inf."""
+    err = np.linalg.norm(x_hat - x, axis=-1) / np.linalg.norm(x, axis=-1)
+    return np.where(np.isfinite(err), err, np.inf)
+
+
+def trajectory_errors(y_hat: np.ndarray, y: np.ndarray, state_basis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Errors of predictions `y_hat (..., K, n)` against `y (..., K, n)` after `x = y @ state_basis`.
+
+    Returns the time-averaged error `(...)` and the error vs time `(..., K)`.
+    """
+    vs_time = relative_error_vs_time(y_hat @ state_basis, y @ state_basis)
+    return vs_time.mean(axis=-1), vs_time
+
+
+def _stats(values: np.ndarray) -> dict:
+    """Mean, median, spread of finite values, with the count of non-finite ones."""
+    values = np.asarray(values, np.float64).ravel()
+    finite = values[np.isfinite(values)]
+    out = {"count": int(values.size), "nonfinite": int(values.size - finite.size)}
+    if finite.size == 0:
+        return out | {k: None for k in ("mean", "median", "std", "q05", "q25", "q75", "q95", "min", "max")}
+    q = np.quantile(finite, [0.05, 0.25, 0.75, 0.95])
+    return out | {
+        "mean": float(finite.mean()), "median": float(np.median(finite)), "std": float(finite.std()),
+        "q05": float(q[0]), "q25": float(q[1]), "q75": float(q[2]), "q95": float(q[3]),
+        "min": float(finite.min()), "max": float(finite.max()),
+    }
+
+
+def _json_list(a: np.ndarray) -> list:
+    return [None if not np.isfinite(v) else float(v) for v in np.asarray(a, np.float64).ravel()]
+
+
+def summarize(errors_SxN: np.ndarray, vs_time_SxNxK: np.ndarray, diverged_S: np.ndarray) -> dict:
+    """The results block: per-IC errors per seed, per-seed mean and median, the summary over the
+    seeds that did not diverge in training, and the error vs time (median and 5-95 % band)."""
+    diverged_S = np.asarray(diverged_S, bool)
+    kept = ~diverged_S
+    per_seed = [
+        {"seed": s, "diverged": bool(diverged_S[s]), "per_ic": _json_list(errors_SxN[s]), **{
+            k: v for k, v in _stats(errors_SxN[s]).items() if k in ("mean", "median", "nonfinite")}}
+        for s in range(errors_SxN.shape[0])
+    ]
+    curves = vs_time_SxNxK[kept].reshape(-1, vs_time_SxNxK.shape[-1])
+    if curves.size:
+        band = np.quantile(np.where(np.isfinite(curves), curves, np.inf), [0.05, 0.5, 0.95], axis=0)
+    else:
+        band = np.full((3, vs_time_SxNxK.shape[-1]), np.nan)
+    return {
+        "summary": _stats(errors_SxN[kept]),
+        "seed_means": _stats(np.array([s["mean"] if s["mean"] is not None else np.inf for s, k in zip(per_seed, kept) if k])),
+        "num_diverged_seeds": int(diverged_S.sum()),
+        "per_seed": per_seed,
+        "error_vs_time": {"q05": _json_list(band[0]), "median": _json_list(band[1]), "q95": _json_list(band[2])},
+    }
+
+
+def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S) -> dict:
+    """Score stacked seeds on the dataset's clean evaluation trajectories (open loop from y_0)."""
+    y_hat = predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u)
+    errors, vs_time = trajectory_errors(y_hat, dataset.eval_y[None], dataset.state_basis)
+    return summarize(errors, vs_time, diverged_S)

@@ -1,0 +1,212 @@
+"""One experiment, end to end: data -> training (with checkpoints) -> evaluation -> results.json."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import OmegaConf
+
+from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import config as config_lib
+from tcblran_jax import data as data_lib
+from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import losses as losses_lib
+from tcblran_jax import model as model_lib
+from tcblran_jax import systems as systems_lib
+from tcblran_jax import train as train_lib
+
+log = logging.getLogger("tcblran_jax")
+logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
+
+RESULTS = "results.json"
+METRICS = "metrics.jsonl"
+
+
+def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.Dataset:
+    """The dataset of a config (data seed `data.seed`), for `split` (default `data.split`)."""
+    s, d = cfg.system, cfg.data
+    key = jax.random.key(d.seed)
+    if s.name == "from_file":
+        return data_lib.file_dataset(
+            d.path, key=key, n_train=s.n_train, snr_db=cfg.noise.snr_db,
+            per_channel_scaling=d.per_channel_scaling, min_samples=max(cfg.model.k_m, cfg.model.k_tm) + 1,
+        )
+    system = systems_lib.make_system(s.name, s.params, s._target_)
+    if len(s.x0) != system.state_dim:
+        raise config_lib.ConfigError(f"system.x0 has {len(s.x0)} entries, system {system.name!r} has {system.state_dim} states")
+    return data_lib.simulated_dataset(
+        system, key=key, dt=s.dt, num_samples=s.num_samples, x0=s.x0, u_max=s.u_max, hold=s.hold,
+        n_train=s.n_train, lift_dim=s.lift_dim, snr_db=cfg.noise.snr_db,
+        per_channel_scaling=d.per_channel_scaling, num_eval=d.num_eval, eval_steps=d.eval_steps,
+        eval_ics=d.eval_ics, split=split or d.split,
+    )
+
+
+def model_spec(cfg: config_lib.Config, dataset: data_lib.Dataset) -> model_lib.ModelSpec:
+    m = cfg.model
+    return model_lib.ModelSpec(
+        obs_dim=dataset.obs_dim, input_dim=dataset.input_dim, latent_dim=m.latent_dim, hidden=m.hidden,
+        depth=m.depth, discretization=m.discretization, dt=dataset.dt, a_scale=m.a_scale, b_init_std=m.b_init_std,
+    )
+
+
+def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.StepConfig:
+    m, t = cfg.model, cfg.train
+    n_train = dataset.y_train.shape[0]
+    if t.batch_size > n_train:
+        raise config_lib.ConfigError(f"train.batch_size={t.batch_size} exceeds the {n_train} training samples")
+    if max(m.k_m, m.k_tm) >= n_train:
+        raise config_lib.ConfigError(f"model.k_m={m.k_m} must be < the {n_train} training samples")
+    return train_lib.StepConfig(
+        spec=model_spec(cfg, dataset),
+        weights=losses_lib.LossWeights(m.k_m, m.k_tm, m.gamma_id, m.gamma_fwd, m.gamma_tc),
+        batch_size=t.batch_size, num_blocks=data_lib.num_blocks(n_train, t.batch_size),
+        tc_start_epoch=m.tc_start_epoch, lr=t.lr, lr_decay=t.lr_decay, decay_epochs=tuple(t.decay_epochs),
+        weight_decay=t.weight_decay, grad_clip=t.grad_clip,
+    )
+
+
+def config_dict(cfg: config_lib.Config) -> dict:
+    return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
+
+
+def fingerprint(cfg: config_lib.Config) -> str:
+    """A hash of everything that changes the numbers (not resume, logging or output paths)."""
+    d = config_dict(cfg)
+    for key in ("resume", "log_every", "checkpoint_every", "devices"):
+        d["train"].pop(key)
+    d.pop("out_dir"), d.pop("debug")
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _read_metrics(path: str, before_epoch: int) -> list[str]:
+    """Lines of an existing metrics file for epochs before `before_epoch` (a torn last line is dropped)."""
+    if not os.path.exists(path):
+        return []
+    lines = []
+    with open(path) as f:
+        for line in f:
+            try:
+                if json.loads(line)["epoch"] < before_epoch:
+                    lines.append(line.rstrip("\n"))
+            except (json.JSONDecodeError, KeyError):
+                continue
+    return lines
+
+
+def _metric_lines(metrics: dict, first_epoch: int, lr_of_epoch) -> list[str]:
+    host = {k: np.asarray(v) for k, v in metrics.items()}  # (S, E)
+    lines = []
+    for e in range(next(iter(host.values())).shape[1]):
+        epoch = first_epoch + e
+        row = {"epoch": epoch, "lr": lr_of_epoch(epoch)}
+        row.update({k: [None if not math.isfinite(x) else float(x) for x in v[:, e]] for k, v in host.items()})
+        lines.append(json.dumps(row))
+    return lines
+
+
+def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
+    """Train `train.seeds` models in one vmapped program; checkpoint, log, and resume.
+
+    Returns the stacked final state (host arrays) and a timing dict.
+    """
+    t_cfg = cfg.train
+    step_cfg = step_config(cfg, dataset)
+    horizon = step_cfg.weights.horizon
+    windows = train_lib.windows_to_device(
+        data_lib.training_windows(dataset.y_train_scaled, dataset.u_train, horizon), horizon
+    )
+    mesh = train_lib.seed_mesh(t_cfg.seeds, t_cfg.devices)
+    windows = train_lib.replicate(windows, mesh)
+    init_keys, shuffle_keys = train_lib.seed_keys(t_cfg.seed, t_cfg.seeds)
+    state = train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg)
+
+    ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, "checkpoints"))
+    metrics_path = os.path.join(out_dir, METRICS)
+    fp = fingerprint(cfg)
+    start = 0
+    latest = ckpts.latest_epoch()
+    if latest is not None and not t_cfg.resume:
+        raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass train.resume=true to continue it")
+    if latest is not None:
+        host_state, meta = ckpts.restore(latest, jax.tree.map(np.asarray, state))
+        if meta.get("fingerprint") != fp:
+            raise config_lib.ConfigError(f"train.resume=true but {out_dir} was trained with a different config")
+        state = jax.tree.map(jnp.asarray, host_state)
+        start = int(meta["epoch"])
+        log.info("resumed from the checkpoint at epoch %d", start)
+    lines = _read_metrics(metrics_path, start)
+    state = train_lib.shard_seeds(state, mesh)
+
+    steps_per_epoch = step_cfg.num_blocks
+    schedule = lambda e: float(step_cfg.lr * step_cfg.lr_decay ** sum(e >= d for d in step_cfg.decay_epochs if d > 0))
+    timing = {"compile_s": 0.0, "train_s": 0.0, "devices": len(mesh.devices), "steps_per_epoch": steps_per_epoch}
+    epoch = start
+    while epoch < t_cfg.epochs:
+        n = min(t_cfg.log_every, t_cfg.epochs - epoch)
+        t0 = time.perf_counter()
+        compiled = train_lib.run_epochs_seeds.lower(state, windows, jnp.int32(epoch), cfg=step_cfg, num_epochs=n).compile()
+        t1 = time.perf_counter()
+        state, metrics = compiled(state, windows, jnp.int32(epoch))
+        jax.block_until_ready(state)
+        t2 = time.perf_counter()
+        timing["compile_s"] += t1 - t0
+        timing["train_s"] += t2 - t1
+        lines += _metric_lines(metrics, epoch, schedule)
+        epoch += n
+        ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
+        if epoch % t_cfg.checkpoint_every == 0 or epoch == t_cfg.epochs:
+            ckpts.save(epoch, state, {"epoch": epoch, "fingerprint": fp})
+        loss = np.asarray(metrics["loss"][:, -1])
+        diverged = np.asarray(state["diverged"])
+        log.info(
+            "epoch %4d/%d  loss median %.4g [%.4g, %.4g]  id %.3g fwd %.3g tc %.3g  %.0f steps/s  diverged %d",
+            epoch, t_cfg.epochs, np.nanmedian(loss), np.nanmin(loss), np.nanmax(loss),
+            *(float(np.nanmedian(np.asarray(metrics[k][:, -1]))) for k in ("loss/id", "loss/fwd", "loss/tc")),
+            n * steps_per_epoch / max(t2 - t1, 1e-9), int(diverged.sum()),
+        )
+    ckpts.close()
+    return jax.tree.map(np.asarray, state), timing
+
+
+def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
+    """Run one configuration into `out_dir` and return (and write) its results."""
+    cfg = config_lib.validate(config_lib.to_config(cfg))
+    os.makedirs(out_dir, exist_ok=True)
+    results_path = os.path.join(out_dir, RESULTS)
+    t0 = time.perf_counter()
+    dataset = build_dataset(cfg)
+    t_data = time.perf_counter() - t0
+    state, timing = train(cfg, dataset, out_dir)
+    spec = model_spec(cfg, dataset)
+    results = {
+        "config": config_dict(cfg),
+        "fingerprint": fingerprint(cfg),
+        "data": dataset.info | {"n_train": int(dataset.y_train.shape[0]), "obs_dim": dataset.obs_dim,
+                                "input_dim": dataset.input_dim, "dt": dataset.dt},
+        "diverged": [
+            {"seed": s, "epoch": int(state["diverged_epoch"][s])}
+            for s in range(cfg.train.seeds) if state["diverged"][s]
+        ],
+        "timing": timing | {"data_s": t_data, "backend": jax.default_backend()},
+    }
+    if dataset.eval_y is not None:
+        t1 = time.perf_counter()
+        results["evaluation"] = eval_lib.evaluate(spec, state["params"], dataset, state["diverged"])
+        results["timing"]["eval_s"] = time.perf_counter() - t1
+        summary = results["evaluation"]["summary"]
+        log.info("%s error over %d ICs x %d seeds: mean %.4g median %.4g", dataset.info["split"],
+                 cfg.data.num_eval, cfg.train.seeds, summary["mean"] or float("nan"), summary["median"] or float("nan"))
+    else:
+        log.info("the data file has no test arrays: no evaluation")
+    ckpt_lib.write_json_atomic(results_path, results)
+    return results

@@ -1,0 +1,82 @@
+"""The tcBLRAN losses (SPEC section 3): identity, forward and temporal consistency, with masks."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from tcblran_jax import model as model_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    k_m: int = 12
+    k_tm: int = 2
+    gamma_id: float = 1.0
+    gamma_fwd: float = 1.0
+    gamma_tc: float = 2.0
+
+    @property
+    def horizon(self) -> int:
+        return max(self.k_m, self.k_tm)
+
+
+def _safe_mean(total, count):
+    return jnp.where(count > 0, total / jnp.maximum(count, 1), 0.0)
+
+
+def identity_loss(y_hat, y):
+    """`1/(2M) sum_j ||y_hat_j0 - y_j0||^2` for `y_hat, y (M, K+1, n)`."""
+    return 0.5 * jnp.mean(jnp.sum(jnp.square(y_hat[:, 0] - y[:, 0]), axis=-1))
+
+
+def forward_loss(y_hat, y, mask, k_m: int):
+    """`1/(2 k_m) sum_{k=1..k_m} mean_j ||y_hat_jk - y_jk||^2`, means over unmasked terms only."""
+    err = jnp.sum(jnp.square(y_hat[:, 1 : k_m + 1] - y[:, 1 : k_m + 1]), axis=-1)  # (M, k_m)
+    w = mask[:, 1 : k_m + 1].astype(err.dtype)
+    count = jnp.sum(w, axis=0)
+    per_k = _safe_mean(jnp.sum(err * w, axis=0), count)
+    return 0.5 * _safe_mean(jnp.sum(per_k), jnp.sum(count > 0))
+
+
+def consistency_loss(z, mask, k_tm: int):
+    """Temporal consistency (paper Eq. pc_loss) for latent rollouts `z (M, K+1, N_l)`.
+
+    `L_k = mean_{p=q..M-1} ||z_p^(k) - z_{p-q}^(k+q)||^2`, `L_q = mean_{k=1..k_tm-q} L_k`,
+    `L_tc = 1/2 mean_{q=1..k_tm-1} L_q`; a vmap over the offsets q; masked targets drop out.
+    """
+    if k_tm < 2:
+        return jnp.zeros((), z.dtype)
+    num = z.shape[0]
+    ks = jnp.arange(1, k_tm)  # static length k_tm - 1; entries with k > k_tm - q are masked
+
+    def per_offset(q):
+        p = jnp.arange(num)
+        earlier = z[jnp.clip(p - q, 0)][:, jnp.clip(ks + q, max=z.shape[1] - 1)]  # z_{p-q}^(k+q)
+        err = jnp.sum(jnp.square(z[:, ks] - earlier), axis=-1)  # (M, k_tm - 1)
+        w = ((p >= q)[:, None] & (ks <= k_tm - q)[None, :] & mask[:, ks]).astype(err.dtype)
+        count = jnp.sum(w, axis=0)
+        per_k = _safe_mean(jnp.sum(err * w, axis=0), count)
+        return _safe_mean(jnp.sum(per_k), jnp.sum(count > 0))
+
+    return 0.5 * jnp.mean(jax.vmap(per_offset)(jnp.arange(1, k_tm)))
+
+
+def total_loss(spec: model_lib.ModelSpec, params, batch, weights: LossWeights, tc_on=True):
+    """`gamma_id L_id + gamma_fwd L_fwd + gamma_tc L_tc` on a batch `{"y", "u", "mask"}`.
+
+    `batch["y"] (M, K+1, n)`, `batch["u"] (M, K, m)`, `batch["mask"] (M, K+1)` with K the horizon.
+    Returns `(loss, {"loss/id", "loss/fwd", "loss/tc"})`; `tc_on` gates the consistency term.
+    """
+    y, u, mask = batch["y"], batch["u"], batch["mask"]
+    z0 = model_lib.encode(spec, params, y[:, 0])
+    z = model_lib.latent_rollout(spec, params, z0, u[:, : weights.horizon])
+    y_hat = model_lib.decode(spec, params, z[:, : weights.k_m + 1])
+    l_id = identity_loss(y_hat, y)
+    l_fwd = forward_loss(y_hat, y, mask, weights.k_m)
+    l_tc = consistency_loss(z, mask, weights.k_tm)
+    gamma_tc = jnp.where(tc_on, weights.gamma_tc, 0.0)
+    loss = weights.gamma_id * l_id + weights.gamma_fwd * l_fwd + gamma_tc * l_tc
+    return loss, {"loss/id": l_id, "loss/fwd": l_fwd, "loss/tc": l_tc}

@@ -1,0 +1,147 @@
+"""Control-affine systems, piecewise-constant controls and their diffrax simulation."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import importlib
+from typing import Any, Callable, Mapping
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlAffineSystem:
+    """`x' = f(x, p) + g(x, p) @ u` with `g(x, p)` of shape `(state_dim, input_dim)`."""
+
+    name: str
+    drift: Callable[[Array, Mapping[str, float]], Array]
+    input_matrix: Callable[[Array, Mapping[str, float]], Array]
+    params: tuple[tuple[str, float], ...]
+    state_dim: int
+    input_dim: int
+
+    def __post_init__(self):
+        if isinstance(self.params, Mapping):  # frozen and hashable, so a system can be a jit static
+            object.__setattr__(self, "params", tuple(sorted((k, float(v)) for k, v in self.params.items())))
+
+    def vector_field(self, x: Array, u: Array) -> Array:
+        p = dict(self.params)
+        return self.drift(x, p) + self.input_matrix(x, p) @ u
+
+
+def _second_order_input(x, p):
+    del p
+    return jnp.array([[0.0], [1.0]], dtype=x.dtype)
+
+
+def _pendulum_drift(x, p):
+    return jnp.stack([x[1], -(p["g"] / p["l"]) * jnp.sin(x[0])])
+
+
+def _vdp_drift(x, p):
+    return jnp.stack([x[1], p["mu"] * (1.0 - x[0] ** 2) * x[1] - x[0]])
+
+
+def _duffing_drift(x, p):
+    return jnp.stack([x[1], -p["delta"] * x[1] - p["alpha"] * x[0] - p["beta"] * x[0] ** 3])
+
+
+def pendulum(g: float = 9.8, l: float = 1.0) -> ControlAffineSystem:
+    """theta'' + (g/l) sin(theta) = u."""
+    return ControlAffineSystem("pendulum", _pendulum_drift, _second_order_input, {"g": g, "l": l}, 2, 1)
+
+
+def vdp(mu: float = 1.0) -> ControlAffineSystem:
+    """x'' = mu (1 - x^2) x' - x + u."""
+    return ControlAffineSystem("vdp", _vdp_drift, _second_order_input, {"mu": mu}, 2, 1)
+
+
+def duffing(alpha: float = -1.0, beta: float = 1.0, delta: float = 0.02) -> ControlAffineSystem:
+    """x'' = -delta x' - alpha x - beta x^3 + u."""
+    params = {"alpha": alpha, "beta": beta, "delta": delta}
+    return ControlAffineSystem("duffing", _duffing_drift, _second_order_input, params, 2, 1)
+
+
+SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
+    "pendulum": pendulum,
+    "vdp": vdp,
+    "duffing": duffing,
+}
+
+
+def make_system(name: str, params: Mapping[str, Any] | None = None, target: str | None = None) -> ControlAffineSystem:
+    """A built-in system by name, or a user's from `target` ("module.attr" returning a system)."""
+    params = dict(params or {})
+    if target:
+        module_name, _, attr = target.rpartition(".")
+        try:
+            factory = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError, ValueError) as err:
+            raise ValueError(f"system._target_={target!r} cannot be imported: {err}") from None
+        system = factory(**params)
+        if not isinstance(system, ControlAffineSystem):
+            raise ValueError(f"system._target_={target!r} returned {type(system).__name__}, not ControlAffineSystem")
+        return system
+    if name not in SYSTEMS:
+        raise ValueError(f"unknown system {name!r}; choose one of {sorted(SYSTEMS)} or give system._target_")
+    try:
+        return SYSTEMS[name](**params)
+    except TypeError as err:
+        raise ValueError(f"bad parameters for system {name!r}: {err}") from None
+
+
+def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, hold: int = 1) -> Array:
+    """Piecewise-constant input `(num_steps, input_dim)`, uniform in [-u_max, u_max], held `hold` intervals."""
+    if hold < 1:
+        raise ValueError(f"hold must be >= 1, got {hold}")
+    num_levels = -(-num_steps // hold)
+    levels = jax.random.uniform(key, (num_levels, input_dim), minval=-u_max, maxval=u_max)
+    return jnp.repeat(levels, hold, axis=0)[:num_steps]
+
+
+@functools.partial(jax.jit, static_argnames=("system", "rtol", "atol"))
+def _simulate(system, x0, u, dt, rtol, atol):
+    term = diffrax.ODETerm(lambda t, x, u_k: system.vector_field(x, u_k))
+    solver = diffrax.Dopri8()
+    controller = diffrax.PIDController(rtol=rtol, atol=atol)
+
+    def interval(x, tu):
+        t0, u_k = tu
+        sol = diffrax.diffeqsolve(
+            term, solver, t0, t0 + dt, dt / 4, x, args=u_k,
+            stepsize_controller=controller, saveat=diffrax.SaveAt(t1=True), max_steps=4096,
+        )
+        x1 = sol.ys[-1]
+        return x1, x1
+
+    ts = dt * jnp.arange(u.shape[0], dtype=x0.dtype)
+    _, xs = jax.lax.scan(interval, x0, (ts, u))
+    return jnp.concatenate([x0[None], xs], axis=0)
+
+
+def simulate(system: ControlAffineSystem, x0, u, dt: float, *, rtol: float = 1e-11, atol: float = 1e-13):
+    """States `(T+1, d)` from `x0 (d,)` under `u (T, m)` held constant on each `[t_k, t_k + dt)`.
+
+    Each interval is its own solve, so no step ever crosses a jump of `u`. Runs in float64
+    and accepts leading batch dimensions on `x0` and `u` (vmapped).
+    """
+    x0 = np.asarray(x0, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    if x0.shape[-1] != system.state_dim:
+        raise ValueError(f"x0 has {x0.shape[-1]} states, system {system.name!r} has {system.state_dim}")
+    if u.ndim < 2 or u.shape[-1] != system.input_dim:
+        raise ValueError(f"u must be (..., T, {system.input_dim}), got {u.shape}")
+    if dt <= 0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    with jax.enable_x64(True):
+        fn = functools.partial(_simulate, system, dt=dt, rtol=rtol, atol=atol)
+        for _ in range(x0.ndim - 1):
+            fn = jax.vmap(fn)
+        xs = fn(jnp.asarray(x0), jnp.asarray(u))
+        return np.asarray(xs)

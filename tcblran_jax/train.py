@@ -1,0 +1,153 @@
+"""Training: AdamW with clipping and the step schedule, one jitted step vmapped over seeds.
+
+Many epochs run inside one compiled `lax.scan` between checkpoints, so the host only touches
+the device once per chunk. A seed whose loss or parameters turn non-finite is frozen at its last
+finite parameters and marked diverged; the other seeds train on unaffected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from tcblran_jax import losses as losses_lib
+from tcblran_jax import model as model_lib
+from tcblran_jax.data import Windows
+
+
+@dataclasses.dataclass(frozen=True)
+class StepConfig:
+    """The static part of a train step (hashable)."""
+
+    spec: model_lib.ModelSpec
+    weights: losses_lib.LossWeights
+    batch_size: int
+    num_blocks: int
+    tc_start_epoch: int
+    lr: float
+    lr_decay: float
+    decay_epochs: tuple[int, ...]
+    weight_decay: float
+    grad_clip: float
+
+    @property
+    def optimizer(self) -> optax.GradientTransformation:
+        """Global-norm clipping, then AdamW under the piecewise-constant schedule (in steps)."""
+        boundaries = {int(e) * self.num_blocks: self.lr_decay for e in self.decay_epochs if e > 0}
+        schedule = optax.piecewise_constant_schedule(self.lr, boundaries)
+        return optax.chain(
+            optax.clip_by_global_norm(self.grad_clip),
+            optax.adamw(schedule, weight_decay=self.weight_decay),
+        )
+
+
+def seed_keys(root_seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
+    """Per-seed init and shuffle keys; seed s gets the same keys whatever the seed count."""
+    root = jax.random.key(root_seed)
+    idx = jnp.arange(num_seeds)
+    init = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(root, 0), s))(idx)
+    shuffle = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(root, 1), s))(idx)
+    return init, shuffle
+
+
+def init_state(cfg: StepConfig, key: jax.Array, shuffle_key: jax.Array) -> dict[str, Any]:
+    """One seed's training state: parameters, optimiser state, divergence flag, keys."""
+    params = model_lib.init_params(cfg.spec, key)
+    return {
+        "params": params,
+        "opt_state": cfg.optimizer.init(params),
+        "diverged": jnp.zeros((), bool),
+        "diverged_epoch": jnp.full((), -1, jnp.int32),
+        "shuffle_key": jax.random.key_data(shuffle_key),
+    }
+
+
+def _all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
+def train_step(state, batch, epoch, *, cfg: StepConfig):
+    """Loss, gradients, clipping and AdamW update for one seed; `(state, metrics)`."""
+    tc_on = epoch >= cfg.tc_start_epoch
+    (loss, terms), grads = jax.value_and_grad(losses_lib.total_loss, argnums=1, has_aux=True)(
+        cfg.spec, state["params"], batch, cfg.weights, tc_on
+    )
+    updates, opt_state = cfg.optimizer.update(grads, state["opt_state"], state["params"])
+    params = optax.apply_updates(state["params"], updates)
+    ok = jnp.isfinite(loss) & _all_finite(params) & ~state["diverged"]
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+    newly_diverged = ~ok & ~state["diverged"]
+    state = {
+        "params": keep(params, state["params"]),
+        "opt_state": keep(opt_state, state["opt_state"]),
+        "diverged": state["diverged"] | newly_diverged,
+        "diverged_epoch": jnp.where(newly_diverged, epoch, state["diverged_epoch"]),
+        "shuffle_key": state["shuffle_key"],
+    }
+    metrics = {"loss": loss, **terms, "grad_norm": optax.global_norm(grads)}
+    return state, metrics
+
+
+def run_epochs(state, windows: dict, first_epoch, *, cfg: StepConfig, num_epochs: int):
+    """`num_epochs` epochs for one seed from `first_epoch`; per-epoch mean metrics `(num_epochs,)`."""
+    key = jax.random.wrap_key_data(state["shuffle_key"])
+    m = cfg.batch_size
+
+    def epoch_body(state, epoch):
+        order = jax.random.permutation(jax.random.fold_in(key, epoch), cfg.num_blocks)
+
+        def block_body(state, block):
+            batch = {k: jax.lax.dynamic_slice_in_dim(v, block * m, m, axis=0) for k, v in windows.items()}
+            return train_step(state, batch, epoch, cfg=cfg)
+
+        state, metrics = jax.lax.scan(block_body, state, order)
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    epochs = first_epoch + jnp.arange(num_epochs, dtype=jnp.int32)
+    return jax.lax.scan(epoch_body, state, epochs)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "num_epochs"), donate_argnums=0)
+def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs: int):
+    """`run_epochs` vmapped over the leading seed axis of `state`; metrics `(S, num_epochs)`."""
+    fn = functools.partial(run_epochs, cfg=cfg, num_epochs=num_epochs)
+    return jax.vmap(fn, in_axes=(0, None, None))(state, windows, first_epoch)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
+    return jax.vmap(functools.partial(init_state, cfg))(init_keys, shuffle_keys)
+
+
+def windows_to_device(windows: Windows, horizon: int) -> dict:
+    """Training windows as float32 device arrays `{"y", "u", "mask"}`."""
+    return {
+        "y": jnp.asarray(windows.y, jnp.float32),
+        "u": jnp.asarray(windows.u[:, :horizon], jnp.float32),
+        "mask": jnp.asarray(windows.mask),
+    }
+
+
+def seed_mesh(num_seeds: int, max_devices: int | None = None) -> Mesh:
+    """A 1-D mesh over the largest number of local devices that divides the seed count."""
+    devices = jax.local_devices()
+    limit = min(len(devices), max_devices or len(devices), num_seeds)
+    count = max(d for d in range(1, limit + 1) if num_seeds % d == 0)
+    return Mesh(np.array(devices[:count]), ("seeds",))
+
+
+def shard_seeds(tree, mesh: Mesh):
+    """Place the leading (seed) axis of every leaf across `mesh`."""
+    sharding = NamedSharding(mesh, PartitionSpec("seeds"))
+    return jax.device_put(tree, sharding)
+
+
+def replicate(tree, mesh: Mesh):
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

@@ -86,6 +86,8 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     table: dict[str, Any] = field(default_factory=dict)  # the Table I column that was applied
+    peers: list[str] = field(default_factory=lambda: [
+        "dmdc", "edmdc", "bilinear_edmd", "edmdc_relift", "bilinear_edmd_relift", "persistence"])
     out_dir: Optional[str] = None  # None: the Hydra run directory
     debug: bool = False
 
@@ -163,6 +165,10 @@ def validate(cfg: Config) -> Config:
     need(m.k_tm >= 1, f"model.k_tm={m.k_tm} must be >= 1 (1 switches the consistency term off)")
     for g in ("gamma_id", "gamma_fwd", "gamma_tc"):
         need(getattr(m, g) >= 0, f"model.{g}={getattr(m, g)} must be >= 0")
+    from tcblran_jax.baselines import PEERS
+
+    unknown_peers = sorted(set(cfg.peers) - set(PEERS))
+    need(not unknown_peers, f"peers={unknown_peers} unknown; allowed: {sorted(PEERS)}")
     need(cfg.noise.snr_db is None or cfg.noise.snr_db == cfg.noise.snr_db, "noise.snr_db must be a number or null")
     if s.name != "from_file" or s.n_train is not None:
         n_train = s.n_train

@@ -88,3 +88,21 @@ def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S) ->
     y_hat = predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u)
     errors, vs_time = trajectory_errors(y_hat, dataset.eval_y[None], dataset.state_basis)
     return summarize(errors, vs_time, diverged_S)
+
+
+def evaluate_peers(dataset: Dataset, names) -> dict:
+    """Fit each classical peer on the (noisy, lifted, raw) training window and score it alike."""
+    from tcblran_jax import baselines
+
+    out = {}
+    for name in names:
+        if name not in baselines.PEERS:
+            raise ValueError(f"unknown peer {name!r}; allowed: {sorted(baselines.PEERS)}")
+        with np.errstate(all="ignore"):  # a peer may blow up on long rollouts: that is its score
+            fitted = baselines.PEERS[name](dataset.y_train, dataset.u_train)
+            y_hat = baselines.predict(fitted, dataset.eval_y[:, 0], dataset.eval_u)
+            errors, vs_time = trajectory_errors(y_hat, dataset.eval_y, dataset.state_basis)
+        hyper = {k: getattr(fitted, k) for k in ("rank", "degree", "ridge") if hasattr(fitted, k)}
+        out[name] = {"summary": _stats(errors), "per_ic": _json_list(errors), "hyper": hyper,
+                     "error_vs_time_median": _json_list(np.median(vs_time, axis=0))}
+    return out

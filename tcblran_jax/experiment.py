@@ -29,6 +29,7 @@ logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at 
 
 RESULTS = "results.json"
 METRICS = "metrics.jsonl"
+TIMING = "timing.json"
 
 
 def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.Dataset:
@@ -179,34 +180,72 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
 
 
 def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
-    """Run one configuration into `out_dir` and return (and write) its results."""
+    """Run one configuration into `out_dir` and return (and write) its results.
+
+    `results.json` holds only what the computation determines (bit-identical across a resume);
+    wall times go to `timing.json`.
+    """
     cfg = config_lib.validate(config_lib.to_config(cfg))
     os.makedirs(out_dir, exist_ok=True)
-    results_path = os.path.join(out_dir, RESULTS)
     t0 = time.perf_counter()
     dataset = build_dataset(cfg)
-    t_data = time.perf_counter() - t0
-    state, timing = train(cfg, dataset, out_dir)
+    timing = {"data_s": time.perf_counter() - t0, "backend": jax.default_backend()}
+    state, train_timing = train(cfg, dataset, out_dir)
+    timing |= train_timing
     spec = model_spec(cfg, dataset)
     results = {
         "config": config_dict(cfg),
         "fingerprint": fingerprint(cfg),
-        "data": dataset.info | {"n_train": int(dataset.y_train.shape[0]), "obs_dim": dataset.obs_dim,
-                                "input_dim": dataset.input_dim, "dt": dataset.dt},
+        "data": dataset.info | {
+            "n_train": int(dataset.y_train.shape[0]), "obs_dim": dataset.obs_dim, "input_dim": dataset.input_dim,
+            "dt": dataset.dt, "scaler": {"low": np.asarray(dataset.scaler.low).tolist(),
+                                         "span": np.asarray(dataset.scaler.span).tolist()},
+        },
         "diverged": [
             {"seed": s, "epoch": int(state["diverged_epoch"][s])}
             for s in range(cfg.train.seeds) if state["diverged"][s]
         ],
-        "timing": timing | {"data_s": t_data, "backend": jax.default_backend()},
     }
     if dataset.eval_y is not None:
         t1 = time.perf_counter()
         results["evaluation"] = eval_lib.evaluate(spec, state["params"], dataset, state["diverged"])
-        results["timing"]["eval_s"] = time.perf_counter() - t1
+        timing["eval_s"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        results["peers"] = eval_lib.evaluate_peers(dataset, cfg.peers)
+        timing["peers_s"] = time.perf_counter() - t2
         summary = results["evaluation"]["summary"]
         log.info("%s error over %d ICs x %d seeds: mean %.4g median %.4g", dataset.info["split"],
-                 cfg.data.num_eval, cfg.train.seeds, summary["mean"] or float("nan"), summary["median"] or float("nan"))
+                 dataset.eval_y.shape[0], cfg.train.seeds, summary["mean"] or float("nan"), summary["median"] or float("nan"))
+        for name, peer in results["peers"].items():
+            log.info("  peer %-21s mean %.4g median %.4g", name, peer["summary"]["mean"] or float("nan"),
+                     peer["summary"]["median"] or float("nan"))
     else:
         log.info("the data file has no test arrays: no evaluation")
-    ckpt_lib.write_json_atomic(results_path, results)
+    ckpt_lib.write_json_atomic(os.path.join(out_dir, TIMING), timing)
+    ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)
     return results
+
+
+def load_run(run_dir: str):
+    """A finished run's `(spec, stacked params, scaler, results)` from its results and last checkpoint."""
+    path = os.path.join(run_dir, RESULTS)
+    if not os.path.isfile(path):
+        raise config_lib.ConfigError(f"run_dir={run_dir!r} holds no {RESULTS}: is it a finished run?")
+    with open(path) as f:
+        results = json.load(f)
+    cfg = config_lib.to_config(results["config"])
+    info = results["data"]
+    shapes = data_lib.Dataset(  # only the shapes and dt matter for the model spec
+        y_train=np.zeros((info["n_train"], info["obs_dim"])), u_train=np.zeros((info["n_train"] - 1, info["input_dim"])),
+        scaler=data_lib.Scaler(np.asarray(info["scaler"]["low"]), np.asarray(info["scaler"]["span"])),
+        state_basis=np.eye(info["obs_dim"]), dt=info["dt"], eval_y=None, eval_u=None, info=info,
+    )
+    step_cfg = step_config(cfg, shapes)
+    like = train_lib.init_seeds(*train_lib.seed_keys(cfg.train.seed, cfg.train.seeds), cfg=step_cfg)
+    ckpts = ckpt_lib.Checkpoints(os.path.join(run_dir, "checkpoints"))
+    epoch = ckpts.latest_epoch()
+    if epoch is None:
+        raise config_lib.ConfigError(f"run_dir={run_dir!r} has no checkpoint")
+    state, _ = ckpts.restore(epoch, jax.tree.map(np.asarray, like))
+    ckpts.close()
+    return step_cfg.spec, state["params"], shapes.scaler, results

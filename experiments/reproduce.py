@@ -1,0 +1,49 @@
+"""Reproduce the paper's grid: `python -m experiments.reproduce [--out results] [OVERRIDES...]`.
+
+Runs (or reuses: every run resumes from its checkpoints) 3 systems x {clean, 20 dB} x {BLRAN,
+tcBLRAN} through a Hydra multirun of `experiments.run`, then writes `summary.json`,
+`summary.md` and the figures. Hydra overrides pass through, e.g. `hydra/launcher=joblib` to run
+the grid in parallel, or `train.epochs=5 train.seeds=2` for a quick look.
+"""
+
+import experiments  # noqa: F401
+
+import argparse
+import shlex
+import subprocess
+import sys
+import time
+
+from tcblran_jax import report
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="results", help="output folder (runs/, summary.*, figures/)")
+    parser.add_argument("--systems", default=",".join(report.SYSTEMS))
+    parser.add_argument("--noises", default=",".join(report.NOISES))
+    parser.add_argument("--models", default=",".join(report.MODELS))
+    parser.add_argument("--report-only", action="store_true", help="only aggregate finished runs")
+    args, overrides = parser.parse_known_args(argv)
+    command = "python -m experiments.reproduce " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+    t0 = time.perf_counter()
+    if not args.report_only:
+        sweep = [
+            sys.executable, "-m", "experiments.run", "-m",
+            f"system={args.systems}", f"noise={args.noises}", f"model={args.models}",
+            "train.resume=true", f"out_dir={args.out}/runs/${{system.name}}_${{noise.name}}_${{model.name}}",
+            f"hydra.sweep.dir={args.out}/multirun", *overrides,
+        ]
+        rc = subprocess.call(sweep)
+        if rc != 0:
+            print(f"error: the sweep failed with exit status {rc}", file=sys.stderr)
+            return rc
+    summary = report.write_report(args.out, wall_s=None if args.report_only else time.perf_counter() - t0,
+                                  command=command)
+    print(open(f"{args.out}/summary.md").read())
+    print(f"wrote {args.out}/summary.json, {args.out}/summary.md and {len(summary['figures'])} figure files")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

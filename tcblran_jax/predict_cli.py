@@ -1,0 +1,65 @@
+"""Predict from a finished run's checkpoint on a user's inputs (the `experiments.predict` command)."""
+
+from __future__ import annotations
+
+import io
+import os
+
+import numpy as np
+
+from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import experiment
+from tcblran_jax.config import ConfigError
+from tcblran_jax.data import DataError, _numeric, _rank
+
+_KEYS = ("run_dir", "input", "output")
+
+
+def parse_args(argv: list[str]) -> dict:
+    """`key=value` arguments, Hydra style; all of run_dir, input and output are required."""
+    args = {}
+    for a in argv:
+        key, sep, value = a.partition("=")
+        if not sep or key not in _KEYS:
+            raise ConfigError(f"argument {a!r}: expected one of {[k + '=...' for k in _KEYS]}")
+        args[key] = value
+    missing = [k for k in _KEYS if k not in args]
+    if missing:
+        raise ConfigError(f"missing argument(s) {[k + '=...' for k in missing]}")
+    return args
+
+
+def load_inputs(path: str, obs_dim: int, input_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """`y0 (N, n)` and `u (N, K, m)` from an `.npz`, checked against the run's dimensions."""
+    if not os.path.isfile(path):
+        raise DataError(f"input={path!r}: no such file")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except Exception as err:
+        raise DataError(f"input={path!r}: not a readable .npz file ({err})") from None
+    for k in ("y0", "u"):
+        if k not in arrays:
+            raise DataError(f"input: missing array {k!r}; need y0 (N, n) and u (N, K, m)")
+    y0, u = _numeric("y0", arrays["y0"]), _numeric("u", arrays["u"])
+    _rank("y0", y0, 2, "(N, n)")
+    _rank("u", u, 3, "(N, K, m)")
+    if y0.shape[1] != obs_dim:
+        raise DataError(f"y0: {y0.shape[1]} channels, the run was trained on {obs_dim}")
+    if u.shape[0] != y0.shape[0] or u.shape[2] != input_dim:
+        raise DataError(f"u: shape {u.shape}, expected (N={y0.shape[0]}, K, m={input_dim})")
+    return y0, u
+
+
+def run(args: dict) -> dict:
+    spec, params, scaler, results = experiment.load_run(args["run_dir"])
+    y0, u = load_inputs(args["input"], spec.obs_dim, spec.input_dim)
+    y = eval_lib.predict(spec, params, scaler, y0, u)
+    diverged = {d["seed"] for d in results["diverged"]}
+    kept = [s for s in range(y.shape[0]) if s not in diverged] or list(range(y.shape[0]))
+    out = {"y": y, "y_mean": y[kept].mean(axis=0), "seeds_in_mean": np.asarray(kept)}
+    buffer = io.BytesIO()
+    np.savez(buffer, **out)
+    ckpt_lib.write_bytes_atomic(args["output"], buffer.getvalue())
+    return out

@@ -1,0 +1,156 @@
+"""The reproduction report: the grid's runs -> `summary.json`, `summary.md` and the paper's figures."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import platform
+
+import numpy as np
+
+from tcblran_jax import checkpoint as ckpt_lib
+
+SYSTEMS = ("pendulum", "vdp", "duffing")
+NOISES = ("clean", "20db")
+MODELS = ("blran", "tcblran")
+
+
+def load_runs(runs_dir: str) -> dict:
+    """`{(system, noise, model): results}` for every finished run under `runs_dir`."""
+    runs = {}
+    for path in sorted(glob.glob(os.path.join(runs_dir, "*", "results.json"))):
+        with open(path) as f:
+            r = json.load(f)
+        c = r["config"]
+        runs[(c["system"]["name"], c["noise"]["name"], c["model"]["name"])] = r | {"run_dir": os.path.dirname(path)}
+    return runs
+
+
+def _errors(results: dict) -> np.ndarray:
+    """Per-IC errors of the seeds that did not diverge, flat (None -> inf)."""
+    return np.array([np.inf if v is None else v for s in results["evaluation"]["per_seed"]
+                     if not s["diverged"] for v in s["per_ic"]], np.float64)
+
+
+def _row(results: dict) -> dict:
+    ev = results["evaluation"]
+    return {
+        "mean": ev["summary"]["mean"], "median": ev["summary"]["median"],
+        "seed_mean_std": ev["seed_means"]["std"], "nonfinite": ev["summary"]["nonfinite"],
+        "diverged_seeds": ev["num_diverged_seeds"], "seeds": len(ev["per_seed"]),
+    }
+
+
+def summarize_runs(runs: dict) -> dict:
+    """The table: per (system, noise), each model's and each peer's mean and median error."""
+    table = {}
+    for (system, noise, model), r in runs.items():
+        if "evaluation" not in r:
+            continue
+        entry = table.setdefault(f"{system}/{noise}", {"system": system, "noise": noise, "models": {}, "peers": {}})
+        entry["models"][model] = _row(r)
+        for name, p in r.get("peers", {}).items():
+            entry["peers"][name] = {"mean": p["summary"]["mean"], "median": p["summary"]["median"]}
+    return table
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.3g}"
+
+
+def markdown_table(table: dict) -> str:
+    """Mean / median error per setting; the model columns add the std of the seed means."""
+    peers = sorted({p for e in table.values() for p in e["peers"]})
+    head = ["setting"] + [m for m in MODELS] + peers
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for key in sorted(table, key=lambda k: (SYSTEMS.index(table[k]["system"]) if table[k]["system"] in SYSTEMS else 9, k)):
+        e = table[key]
+        cells = [key]
+        for m in MODELS:
+            r = e["models"].get(m)
+            cells.append("-" if r is None else
+                         f"{_fmt(r['mean'])} / {_fmt(r['median'])} (±{_fmt(r['seed_mean_std'])})"
+                         + (f", {r['diverged_seeds']} div." if r["diverged_seeds"] else "")
+                         + (f", {r['nonfinite']} inf" if r["nonfinite"] else ""))
+        cells += [f"{_fmt(e['peers'][p]['mean'])} / {_fmt(e['peers'][p]['median'])}" if p in e["peers"] else "-"
+                  for p in peers]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def machine() -> dict:
+    import jax
+
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "backend": jax.default_backend(),
+            "devices": len(jax.devices()), "jax": jax.__version__, "python": platform.python_version()}
+
+
+def figures(runs: dict, fig_dir: str) -> list[str]:
+    """Box plots per system (paper Figs. 2, 4, 5), error vs time (Fig. 3), one trajectory per system."""
+    from tcblran_jax import plots
+
+    written = []
+    errors, peers = {}, {}
+    for (system, noise, model), r in runs.items():
+        if "evaluation" in r:
+            errors.setdefault(system, {}).setdefault(noise, {})[model] = _errors(r)
+            peers.setdefault(system, {})[noise] = {k: v["summary"]["median"] for k, v in r.get("peers", {}).items()
+                                                   if v["summary"]["median"] is not None}
+    if errors:
+        written += plots.error_boxplots(errors, os.path.join(fig_dir, "error_boxplots"), peers=peers)
+    for system in {k[0] for k in runs}:
+        curves = {f"{model} ({noise})": runs[(system, noise, model)]["evaluation"]["error_vs_time"]
+                  for noise in NOISES for model in MODELS if "evaluation" in runs.get((system, noise, model), {})}
+        if curves:
+            dt = next(r["data"]["dt"] for k, r in runs.items() if k[0] == system)
+            written += plots.error_vs_time(curves, dt, os.path.join(fig_dir, f"error_vs_time_{system}"),
+                                           title=f"{system}: relative error vs time")
+        written += _trajectory_figure(runs, system, fig_dir)
+    return written
+
+
+def _trajectory_figure(runs: dict, system: str, fig_dir: str) -> list[str]:
+    """Prediction vs truth for the first evaluation IC, each model trained on clean data."""
+    from tcblran_jax import config as config_lib
+    from tcblran_jax import evaluate as eval_lib
+    from tcblran_jax import experiment, plots
+
+    chosen = [(m, runs[(system, "clean", m)]) for m in MODELS if (system, "clean", m) in runs]
+    if not chosen:
+        return []
+    dataset = experiment.build_dataset(config_lib.to_config(chosen[0][1]["config"]))
+    if dataset.eval_y is None:
+        return []
+    basis = dataset.state_basis
+    preds = {}
+    for model, r in chosen:
+        spec, params, scaler, _ = experiment.load_run(r["run_dir"])
+        y_hat = eval_lib.predict(spec, params, scaler, dataset.eval_y[:1, 0], dataset.eval_u[:1])
+        kept = [s for s in range(y_hat.shape[0]) if not r["evaluation"]["per_seed"][s]["diverged"]] or [0]
+        preds[f"{model} (seed median)"] = np.median(y_hat[kept, 0], axis=0) @ basis
+    t = dataset.dt * np.arange(dataset.eval_y.shape[1])
+    return plots.trajectory_plot(t, dataset.eval_y[0] @ basis, preds, os.path.join(fig_dir, f"trajectory_{system}"),
+                                 title=f"{system}: one test IC, clean training data")
+
+
+def write_report(out_dir: str, *, wall_s: float | None = None, command: str = "") -> dict:
+    """Aggregate `out_dir/runs/*` into `out_dir/summary.{json,md}` and `out_dir/figures/`."""
+    runs = load_runs(os.path.join(out_dir, "runs"))
+    table = summarize_runs(runs)
+    fig_paths = figures(runs, os.path.join(out_dir, "figures"))
+    summary = {"command": command, "wall_s": wall_s, "machine": machine(), "table": table,
+               "figures": [os.path.relpath(p, out_dir) for p in fig_paths]}
+    ckpt_lib.write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
+    md = [f"# Reproduction summary\n", f"Command: `{command}`  ", f"Machine: {summary['machine']}  ",
+          f"Wall time: {_fmt(wall_s)} s\n",
+          "Time-averaged relative error over the evaluation ICs x seeds, `mean / median (± std of the seed means)`;",
+          "seeds that diverged in training are excluded and counted.\n", markdown_table(table), ""]
+    ckpt_lib.write_atomic(os.path.join(out_dir, "summary.md"), "\n".join(md) + "\n")
+    return summary

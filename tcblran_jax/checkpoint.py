@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from typing import Any
 
@@ -75,6 +76,16 @@ class Checkpoints:
         )
         state = jax.tree.map(lambda ref, x: np.asarray(x, dtype=np.asarray(ref).dtype), like, out["state"])
         return state, dict(out["meta"])
+
+    def set_aside(self, epoch: int) -> str:
+        """Move an unreadable checkpoint out of the manager's folder (kept for inspection)."""
+        src = os.path.join(self._manager.directory, str(epoch))
+        dst = os.path.join(os.path.dirname(str(self._manager.directory)), "checkpoints.unreadable", str(epoch))
+        os.makedirs(os.path.dirname(dst), exist_ok=True)
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.move(src, dst)
+        self._manager.reload()
+        return dst
 
     def close(self) -> None:
         self._manager.close()

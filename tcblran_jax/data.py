@@ -212,7 +212,7 @@ _OPTIONAL = ("test_y0", "test_u", "test_y")
 
 def _numeric(name: str, a) -> np.ndarray:
     a = np.asarray(a)
-    if a.dtype.kind not in "biuf":
+    if a.dtype.kind not in "iuf":
         raise DataError(f"{name}: dtype {a.dtype} is not numeric")
     a = a.astype(np.float64)
     if not np.all(np.isfinite(a)):
@@ -238,13 +238,13 @@ def validate_trajectory(arrays: dict, *, min_samples: int = 2) -> dict:
     y, u, dt = out["y"], out["u"], out["dt"]
     _rank("y", y, 2, "(T, n)")
     _rank("u", u, 2, "(T-1, m)")
+    if y.shape[1] < 1 or u.shape[1] < 1:
+        raise DataError(f"y and u need at least one channel, got y {y.shape}, u {u.shape}")
     if dt.size != 1:
         raise DataError(f"dt: expected a scalar, got shape {dt.shape}")
     out["dt"] = float(dt.reshape(()))
     if out["dt"] <= 0:
         raise DataError(f"dt: must be positive, got {out['dt']}")
-    if y.shape[1] < 1 or u.shape[1] < 1:
-        raise DataError(f"y and u need at least one channel, got y {y.shape}, u {u.shape}")
     if u.shape[0] != y.shape[0] - 1:
         raise DataError(f"u: length {u.shape[0]} must be len(y) - 1 = {y.shape[0] - 1}")
     if y.shape[0] < min_samples:

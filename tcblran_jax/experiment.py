@@ -77,15 +77,17 @@ def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.
 
 
 def config_dict(cfg: config_lib.Config) -> dict:
-    return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
+    """The config as recorded with results: without how this process was invoked (resume, paths)."""
+    d = OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
+    d["train"].pop("resume"), d.pop("out_dir"), d.pop("debug")
+    return d
 
 
 def fingerprint(cfg: config_lib.Config) -> str:
-    """A hash of everything that changes the numbers (not resume, logging or output paths)."""
+    """A hash of everything that changes the numbers (not logging, checkpoint or device layout)."""
     d = config_dict(cfg)
-    for key in ("resume", "log_every", "checkpoint_every", "devices"):
+    for key in ("log_every", "checkpoint_every", "devices"):
         d["train"].pop(key)
-    d.pop("out_dir"), d.pop("debug")
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -115,6 +117,21 @@ def _metric_lines(metrics: dict, first_epoch: int, lr_of_epoch) -> list[str]:
     return lines
 
 
+def _restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like, out_dir: str):
+    """The newest checkpoint that restores; a damaged one is skipped with a warning."""
+    for epoch in sorted(ckpts.all_epochs(), reverse=True):
+        try:
+            state, meta = ckpts.restore(epoch, like)
+            if int(meta["epoch"]) != epoch:
+                raise ValueError(f"its metadata says epoch {meta['epoch']}")
+            return state, meta
+        except Exception as err:  # truncated or corrupted files
+            moved = ckpts.set_aside(epoch)
+            log.warning("checkpoint %d is unreadable (%s); moved to %s, trying an older one", epoch,
+                        (str(err).splitlines() or [type(err).__name__])[0][:200], moved)
+    raise config_lib.ConfigError(f"no readable checkpoint in {out_dir}/checkpoints; remove it to start afresh")
+
+
 def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     """Train `train.seeds` models in one vmapped program; checkpoint, log, and resume.
 
@@ -139,7 +156,7 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     if latest is not None and not t_cfg.resume:
         raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass train.resume=true to continue it")
     if latest is not None:
-        host_state, meta = ckpts.restore(latest, jax.tree.map(np.asarray, state))
+        host_state, meta = _restore_latest_readable(ckpts, jax.tree.map(np.asarray, state), out_dir)
         if meta.get("fingerprint") != fp:
             raise config_lib.ConfigError(f"train.resume=true but {out_dir} was trained with a different config")
         state = jax.tree.map(jnp.asarray, host_state)

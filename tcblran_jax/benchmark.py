@@ -1,0 +1,624 @@
+"""Benchmarks of the training core and the paper grid: step times, compile, data, evaluation, memory.
+
+`python -m experiments.benchmark [--quick] [--json PATH]` runs `main`. Every number comes from the
+real code paths: settings composed from `conf/` by Hydra, data from `experiment.build_dataset`,
+the compiled `train.run_epochs_seeds` chunk placed exactly as `experiment.train` places it, and
+`experiment.train` itself for the numbers "inside the real training loop".
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import glob
+import json
+import logging
+import math
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tcblran_jax import config as config_lib
+from tcblran_jax import data as data_lib
+from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import experiment
+from tcblran_jax import report
+from tcblran_jax import train as train_lib
+
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), os.pardir))
+CONF_DIR = os.path.join(REPO, "conf")
+SETTINGS = {  # the paper settings whose step time is measured
+    "pendulum": ("system=pendulum", "noise=clean", "model=tcblran"),
+    "vdp": ("system=vdp", "noise=clean", "model=tcblran"),
+}
+GRID = tuple((s, n, m) for s in report.SYSTEMS for n in report.NOISES for m in report.MODELS)
+TARGETS = {  # the issue's targets on a 2-core CPU, float32
+    "real_loop_ms_per_step": 4.0,  # 10 pendulum seeds, everything in the loop amortised per step
+    "real_loop_vs_single_loop": 0.2,  # ... over the 10 x single-seed loop of the same run
+    "compile_s": 2.0,  # the train-step chunk, per setting
+    "grid_s": 480.0,  # the full paper grid, wall
+    "memory_mb": 2048.0,  # peak host RSS of the 20-seed VdP program
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How much to measure: seed counts, chunk length, how many timed steps and calls."""
+
+    seeds: tuple[int, ...] = (1, 2, 5, 10, 20)
+    chunk_epochs: int | None = None  # None: the config's train.log_every (the real loop's chunk)
+    min_steps: int = 200
+    min_calls: int = 8
+    warmup_calls: int = 1
+    real_epochs: int | None = None  # None: the config's train.epochs
+    memory_seeds: int = 20
+
+
+QUICK = Plan(seeds=(1, 2, 10), chunk_epochs=10, min_steps=40, min_calls=3, real_epochs=100)
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One composed configuration with its dataset, step config and host training windows."""
+
+    name: str
+    cfg: config_lib.Config
+    dataset: data_lib.Dataset
+    step_cfg: train_lib.StepConfig
+    windows: data_lib.Windows
+
+
+# ---------------------------------------------------------------- machine and settings
+
+
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (the platform's processor string elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def _version(module: str) -> str | None:
+    try:
+        return __import__(module).__version__
+    except (ImportError, AttributeError):
+        return None
+
+
+def machine_info() -> dict:
+    """CPU, cores, backend, devices and library versions of this process."""
+    devices = jax.devices()
+    return {
+        "cpu": cpu_model(), "cores": len(os.sched_getaffinity(0)), "cpu_count": os.cpu_count(),
+        "backend": jax.default_backend(), "device_count": len(devices),
+        "device_kind": devices[0].device_kind, "platform": platform.platform(),
+        "python": platform.python_version(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        **{name: _version(name) for name in ("jax", "jaxlib", "flax", "optax", "numpy")},
+        "load_avg_start": list(os.getloadavg()),
+    }
+
+
+def compose(overrides, conf_dir: str = CONF_DIR) -> config_lib.Config:
+    """A validated `Config` composed from `conf/` with Hydra overrides, as `experiments.run` sees it."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    config_lib.register()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=conf_dir, version_base="1.3"):
+            raw = hydra_compose(config_name="config", overrides=list(overrides))
+    finally:
+        GlobalHydra.instance().clear()
+    return config_lib.validate(config_lib.to_config(raw))
+
+
+def with_train(cfg: config_lib.Config, **changes) -> config_lib.Config:
+    """`cfg` with some `train.*` fields replaced (and validated again)."""
+    return config_lib.validate(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes)))
+
+
+def timed(fn, *args, **kwargs):
+    """`(fn(*args, **kwargs), wall seconds)`."""
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0
+
+
+def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
+    """The setting of `cfg`, and its dataset's build time on a cold (first) and a warm call."""
+    jax.clear_caches()  # the first call pays the simulator's compile, as in a fresh process
+    dataset, first = timed(experiment.build_dataset, cfg)
+    _, second = timed(experiment.build_dataset, cfg)
+    step_cfg = experiment.step_config(cfg, dataset)
+    horizon = step_cfg.weights.horizon
+    windows = data_lib.training_windows(dataset.y_train_scaled, dataset.u_train, horizon)
+    return Setting(name, cfg, dataset, step_cfg, windows), {"first_s": first, "second_s": second}
+
+
+# ---------------------------------------------------------------- the compiled chunk
+
+
+def place(setting: Setting, num_seeds: int, seed_slice: slice | None = None):
+    """`(state, windows, devices)` for `num_seeds` seeds, sharded exactly as `experiment.train` does.
+
+    `seed_slice` keeps only those seeds of the `num_seeds` stacked ones (a single-seed program).
+    """
+    horizon = setting.step_cfg.weights.horizon
+    init_keys, shuffle_keys = train_lib.seed_keys(setting.cfg.train.seed, num_seeds)
+    state = train_lib.init_seeds(init_keys, shuffle_keys, cfg=setting.step_cfg)
+    if seed_slice is not None:
+        state = jax.tree.map(lambda x: np.asarray(x)[seed_slice], state)
+    count = jax.tree.leaves(state)[0].shape[0]
+    mesh = train_lib.seed_mesh(count, setting.cfg.train.devices)
+    windows = train_lib.replicate(train_lib.windows_to_device(setting.windows, horizon), mesh)
+    return train_lib.shard_seeds(state, mesh), windows, len(mesh.devices.flat)
+
+
+def compile_chunk(step_cfg: train_lib.StepConfig, state, windows, num_epochs: int):
+    """The compiled chunk of `num_epochs` epochs, cold, and its lowering and compile wall times."""
+    jax.clear_caches()
+    lowered, lower_s = timed(
+        train_lib.run_epochs_seeds.lower, state, windows, jnp.int32(0), cfg=step_cfg, num_epochs=num_epochs
+    )
+    compiled, compile_s = timed(lowered.compile)
+    return compiled, {"lower_s": lower_s, "xla_s": compile_s, "compile_s": lower_s + compile_s}
+
+
+def call_chunk(compiled, state, windows, epoch: int):
+    """One blocking call of a compiled chunk: `(new state, wall seconds)`."""
+    t0 = time.perf_counter()
+    out = compiled(state, windows, jnp.int32(epoch))
+    jax.block_until_ready(out)
+    return out[0], time.perf_counter() - t0
+
+
+def chunk_epoch(i: int, num_epochs: int, total_epochs: int) -> int:
+    """The first epoch of the i-th chunk, wrapped into the schedule of `total_epochs`."""
+    return (i * num_epochs) % max(total_epochs, 1)
+
+
+def time_chunks(compiled, states: list, windows, calls: int, warmup: int, num_epochs: int, total_epochs: int):
+    """Wall seconds per round of chunk calls, one call per state in `states` (summed), after warm-up."""
+    times = []
+    for i in range(warmup + calls):
+        epoch = chunk_epoch(i, num_epochs, total_epochs)
+        total = 0.0
+        for j, state in enumerate(states):
+            states[j], t = call_chunk(compiled, state, windows, epoch)
+            total += t
+        if i >= warmup:
+            times.append(total)
+    return times
+
+
+def _stats_ms(per_call_s: list[float], steps_per_call: int) -> dict:
+    per_step = [1e3 * t / steps_per_call for t in per_call_s]
+    return {
+        "median_ms": statistics.median(per_step), "min_ms": min(per_step), "max_ms": max(per_step),
+        "calls": len(per_step), "steps": len(per_step) * steps_per_call,
+    }
+
+
+def chunk_shape(setting: Setting, plan: Plan) -> tuple[int, int, int]:
+    """`(epochs per call, steps per call, timed calls)` for the step-time measurement."""
+    num_epochs = plan.chunk_epochs or setting.cfg.train.log_every
+    steps_per_call = num_epochs * setting.step_cfg.num_blocks
+    calls = max(plan.min_calls, math.ceil(plan.min_steps / steps_per_call))
+    return num_epochs, steps_per_call, calls
+
+
+def measure_vmapped(setting: Setting, num_seeds: int, plan: Plan) -> dict:
+    """Compile and time the `num_seeds`-seed vmapped chunk."""
+    num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
+    state, windows, devices = place(setting, num_seeds)
+    compiled, compile_times = compile_chunk(setting.step_cfg, state, windows, num_epochs)
+    times = time_chunks(compiled, [state], windows, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
+    return {"seeds": num_seeds, "devices": devices, **compile_times, **_stats_ms(times, steps_per_call)}
+
+
+def measure_loop(setting: Setting, num_seeds: int, compiled_single, plan: Plan) -> dict:
+    """Time `num_seeds` single-seed programs called one after another per chunk (time summed)."""
+    num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
+    placed = [place(setting, num_seeds, slice(s, s + 1)) for s in range(num_seeds)]
+    states, windows = [p[0] for p in placed], placed[0][1]
+    times = time_chunks(compiled_single, states, windows, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
+    return {"seeds": num_seeds, **_stats_ms(times, steps_per_call)}
+
+
+def measure_steps(setting: Setting, plan: Plan) -> dict:
+    """Vmapped and single-seed-loop step times for every seed count of `plan`, with compile times."""
+    num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
+    state, windows, _ = place(setting, 1)
+    single, single_compile = compile_chunk(setting.step_cfg, state, windows, num_epochs)
+    rows = []
+    for s in plan.seeds:
+        vm = measure_vmapped(setting, s, plan)
+        loop = measure_loop(setting, s, single, plan)
+        rows.append({
+            "seeds": s, "devices": vm["devices"], "vmapped": vm, "loop": loop,
+            "ratio": vm["median_ms"] / loop["median_ms"], "per_seed_ms": vm["median_ms"] / s,
+        })
+    return {
+        "epochs_per_call": num_epochs, "steps_per_call": steps_per_call, "steps_per_epoch": setting.step_cfg.num_blocks,
+        "single_compile": single_compile, "rows": rows,
+    }
+
+
+# ---------------------------------------------------------------- the real training loop
+
+
+@contextlib.contextmanager
+def run_log(path: str):
+    """Send the `tcblran_jax` logger to `path` at INFO, as a Hydra run does, for the duration."""
+    logger = logging.getLogger("tcblran_jax")
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
+    old_level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old_level)
+        handler.close()
+
+
+def evaluate_timed(setting: Setting, params, diverged) -> dict:
+    """Wall seconds of the evaluation and of the classical peers, as `train_and_evaluate` runs them."""
+    _, eval_s = timed(eval_lib.evaluate, setting.step_cfg.spec, params, setting.dataset, diverged)
+    _, peers_s = timed(eval_lib.evaluate_peers, setting.dataset, setting.cfg.peers)
+    return {"eval_s": eval_s, "peers_s": peers_s}
+
+
+def real_run(setting: Setting, plan: Plan) -> dict:
+    """`experiment.train` (checkpoints, metrics, logging) then evaluation and peers, timed.
+
+    This is `experiment.train_and_evaluate` less the data build (timed apart) and the result files.
+    """
+    epochs = plan.real_epochs or setting.cfg.train.epochs
+    cfg = with_train(setting.cfg, epochs=epochs)
+    jax.clear_caches()  # compile cold, as in a fresh process
+    with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp, run_log(os.path.join(tmp, "run.log")):
+        (state, timing), wall = timed(experiment.train, cfg, setting.dataset, tmp)
+    evals = evaluate_timed(setting, state["params"], state["diverged"])
+    steps = epochs * timing["steps_per_epoch"]
+    chunks = math.ceil(epochs / cfg.train.log_every)
+    out = {
+        "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, "chunks": chunks, "devices": timing["devices"],
+        "wall_s": wall, "compile_s": timing["compile_s"], "train_s": timing["train_s"],
+        "overhead_s": wall - timing["compile_s"] - timing["train_s"],
+        "train_ms_per_step": 1e3 * timing["train_s"] / steps,
+        "all_in_ms_per_step": 1e3 * (wall - timing["compile_s"]) / steps, **evals,
+        "epoch_s": (wall + evals["eval_s"] + evals["peers_s"]) / epochs,
+    }
+    return out | full_run_estimate(out, setting.cfg.train.epochs)
+
+
+def full_run_estimate(run: dict, full_epochs: int) -> dict:
+    """A run of `full_epochs` from a measured run: compile and evaluation once, the rest scaled."""
+    scale = full_epochs / run["epochs"]
+    train = (run["wall_s"] - run["compile_s"]) * scale
+    full = run["compile_s"] + train + run["eval_s"] + run["peers_s"]
+    return {"full_epochs": full_epochs, "full_run_s": full, "full_run_extrapolated": scale != 1,
+            "full_epoch_s": full / full_epochs}
+
+
+# ---------------------------------------------------------------- the grid
+
+
+def shape_key(step_cfg: train_lib.StepConfig) -> str:
+    """What fixes a train step's cost: model shapes, batch, batches per epoch and horizons."""
+    s, w = step_cfg.spec, step_cfg.weights
+    return (f"obs{s.obs_dim}-in{s.input_dim}-lat{s.latent_dim}-h{s.hidden}x{s.depth}-{s.discretization}"
+            f"-b{step_cfg.batch_size}x{step_cfg.num_blocks}-km{w.k_m}-ktm{w.k_tm}")
+
+
+def step_classes(settings: dict, steps: dict, runs: dict) -> dict:
+    """`{shape key: per-step, compile and per-chunk overhead seconds}` of the measured settings.
+
+    From the real run where there is one, else from the chunk at the grid's seed count.
+    """
+    classes = {}
+    for name, setting in settings.items():
+        run = runs.get(name)
+        if run is not None:
+            entry = {"step_s": run["train_s"] / run["steps"], "compile_s": run["compile_s"],
+                     "overhead_per_chunk_s": run["overhead_s"] / run["chunks"], "source": f"real run of {name}"}
+        else:
+            row = next((r for r in steps.get(name, {}).get("rows", []) if r["seeds"] == setting.cfg.train.seeds), None)
+            if row is None:
+                continue
+            entry = {"step_s": row["vmapped"]["median_ms"] / 1e3, "compile_s": row["vmapped"]["compile_s"],
+                     "overhead_per_chunk_s": 0.0, "source": f"chunk of {name} (no loop overhead)"}
+        classes[shape_key(setting.step_cfg)] = entry | {"setting": name}
+    return classes
+
+
+def grid_cell(system: str, noise: str, model: str, overrides) -> dict:
+    """One grid cell's data build, evaluation and peers wall times, in a grid run's order."""
+    cfg = compose([f"system={system}", f"noise={noise}", f"model={model}", *overrides])
+    dataset, data_s = timed(experiment.build_dataset, cfg)
+    step_cfg = experiment.step_config(cfg, dataset)
+    setting = Setting(f"{system}_{noise}_{model}", cfg, dataset, step_cfg, None)
+    init_keys, shuffle_keys = train_lib.seed_keys(cfg.train.seed, cfg.train.seeds)
+    state = train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg)
+    evals = evaluate_timed(setting, state["params"], np.asarray(state["diverged"]))
+    return {
+        "cell": setting.name, "key": shape_key(step_cfg), "seeds": cfg.train.seeds, "epochs": cfg.train.epochs,
+        "steps": cfg.train.epochs * step_cfg.num_blocks, "chunks": math.ceil(cfg.train.epochs / cfg.train.log_every),
+        "data_s": data_s, **evals,
+    }
+
+
+def project_cell(cell: dict, classes: dict) -> dict:
+    """A cell's projected wall: data + compile + steps x step time + loop overhead + eval + peers."""
+    c = classes.get(cell["key"])
+    if c is None:
+        return cell | {"class": None, "total_s": None}
+    train_s = cell["steps"] * c["step_s"]
+    overhead_s = cell["chunks"] * c["overhead_per_chunk_s"]
+    total = cell["data_s"] + c["compile_s"] + train_s + overhead_s + cell["eval_s"] + cell["peers_s"]
+    return cell | {"class": c["setting"], "compile_s": c["compile_s"], "train_s": train_s,
+                   "overhead_s": overhead_s, "total_s": total}
+
+
+def startup_seconds() -> float:
+    """Wall seconds of a fresh process importing the run entry point (JAX, Hydra, the package)."""
+    _, wall = timed(subprocess.run, [sys.executable, "-c", "import experiments.run"], cwd=REPO,
+                    check=True, capture_output=True)
+    return wall
+
+
+def project_grid(classes: dict, overrides) -> dict:
+    """The projected wall of the 12-cell paper grid, each cell's data, eval and peers measured."""
+    jax.clear_caches()  # one fresh process runs the cells in this order
+    cells = [project_cell(grid_cell(*c, overrides), classes) for c in GRID]
+    startup = startup_seconds()
+    missing = [c["cell"] for c in cells if c["total_s"] is None]
+    total = startup + sum(c["total_s"] for c in cells if c["total_s"] is not None)
+    return {"cells": cells, "startup_s": startup, "total_s": total, "complete": not missing, "unprojected": missing,
+            "models": sum(c["seeds"] for c in cells)}
+
+
+def measure_grid(overrides) -> dict:
+    """Run `python -m experiments.reproduce` into a temporary folder and time it (with its runs' timings)."""
+    with tempfile.TemporaryDirectory(prefix="tcblran-grid-") as tmp:
+        command = [sys.executable, "-m", "experiments.reproduce", "--out", tmp, *overrides]
+        with open(os.path.join(tmp, "reproduce.log"), "w") as log:
+            proc, wall = timed(subprocess.run, command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+        timings = [json.load(open(p)) for p in sorted(glob.glob(os.path.join(tmp, "runs", "*", experiment.TIMING)))]
+        tail = open(os.path.join(tmp, "reproduce.log")).read()[-2000:] if proc.returncode else ""
+    parts = ("data_s", "compile_s", "train_s", "eval_s", "peers_s")
+    sums = {k: sum(t.get(k, 0.0) for t in timings) for k in parts}
+    return {"wall_s": wall, "returncode": proc.returncode, "runs": len(timings), "sums": sums, "log_tail": tail}
+
+
+# ---------------------------------------------------------------- memory (in a subprocess)
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
+    """Peak RSS of this process after compiling and running two chunks of `num_seeds` seeds."""
+    setting, _ = prepare(name, compose([*SETTINGS[name], *overrides]))
+    before = _rss_mb()
+    num_epochs = num_epochs or setting.cfg.train.log_every
+    state, windows, devices = place(setting, num_seeds)
+    compiled, compile_times = compile_chunk(setting.step_cfg, state, windows, num_epochs)
+    for i in range(2):
+        state, _ = call_chunk(compiled, state, windows, i * num_epochs)
+    analysis = compiled.memory_analysis()
+    sizes = {k: getattr(analysis, k) / 2**20 for k in ("argument_size_in_bytes", "output_size_in_bytes",
+                                                        "temp_size_in_bytes", "generated_code_size_in_bytes")
+             if analysis is not None and hasattr(analysis, k)}
+    return {"setting": name, "seeds": num_seeds, "devices": devices, "epochs_per_call": num_epochs,
+            "rss_before_mb": before, "peak_rss_mb": _rss_mb(), "xla_mb": sizes, **compile_times}
+
+
+def memory_subprocess(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
+    """`memory_probe` in a fresh process (the same XLA_FLAGS), so its peak RSS is its own."""
+    code = ("import experiments, json, sys; from tcblran_jax import benchmark as b; "
+            "print(json.dumps(b.memory_probe(*json.loads(sys.argv[1]))))")
+    args = json.dumps([name, num_seeds, num_epochs, list(overrides)])
+    proc = subprocess.run([sys.executable, "-c", code, args], cwd=REPO, capture_output=True, text=True)
+    if proc.returncode:
+        return {"setting": name, "seeds": num_seeds, "error": proc.stderr[-2000:]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------- targets and the table
+
+
+def _real_10(results: dict) -> tuple[dict | None, dict | None]:
+    """The pendulum real run and its seed count's single-seed loop row, where measured."""
+    run = results["real"].get("pendulum")
+    rows = results["steps"].get("pendulum", {}).get("rows", [])
+    row = next((r for r in rows if run and r["seeds"] == run["seeds"]), None)
+    return run, row
+
+
+def check_targets(results: dict) -> list[dict]:
+    """Each target of the issue with its measured value and whether it is met (None: not measured)."""
+    run, row = _real_10(results)
+    ms = run["all_in_ms_per_step"] if run else None
+    ratio = ms / row["loop"]["median_ms"] if ms is not None and row else None
+    compiles = [r["vmapped"]["compile_s"] for name, s in results["steps"].items() for r in s["rows"]
+                if r["seeds"] == results["settings"][name]["seeds"]]
+    grid = results.get("grid_measured", {}).get("wall_s") or results.get("grid", {}).get("total_s")
+    mem = results.get("memory", {}).get("peak_rss_mb")
+    values = {
+        "real_loop_ms_per_step": ms, "real_loop_vs_single_loop": ratio,
+        "compile_s": max(compiles) if compiles else None, "grid_s": grid, "memory_mb": mem,
+    }
+    return [{"target": k, "limit": TARGETS[k], "value": v, "met": None if v is None else bool(v <= TARGETS[k])}
+            for k, v in values.items()]
+
+
+def _f(v, digits: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def md_table(header: list[str], rows: list[list]) -> str:
+    """A markdown table of already formatted cells."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(_f(c) for c in r) + " |" for r in rows])
+
+
+def steps_table(name: str, steps: dict) -> str:
+    """Step times of one setting: vmapped vs single-seed loop per seed count."""
+    head = (f"### {name}: {steps['steps_per_epoch']} step(s)/epoch, {steps['epochs_per_call']} epochs/call, "
+            f"single-seed compile {steps['single_compile']['compile_s']:.2f} s")
+    rows = [[r["seeds"], r["devices"], r["vmapped"]["median_ms"], r["vmapped"]["min_ms"], r["loop"]["median_ms"],
+             r["ratio"], r["per_seed_ms"], r["vmapped"]["compile_s"], r["vmapped"]["steps"]] for r in steps["rows"]]
+    return head + "\n\n" + md_table(
+        ["S", "devices", "vmapped ms/step (median)", "min", "S x single loop ms/step", "ratio", "ms/seed-step",
+         "compile s", "timed steps"], rows)
+
+
+def real_table(real: dict) -> str:
+    """The real training loop per setting."""
+    rows = [[n, r["seeds"], r["epochs"], r["steps"], r["compile_s"], r["train_s"], r["overhead_s"], r["wall_s"],
+             r["train_ms_per_step"], r["all_in_ms_per_step"], r["eval_s"], r["peers_s"], r["epoch_s"] * 1e3,
+             r["full_run_s"], r["full_run_extrapolated"]] for n, r in real.items()]
+    return "### real training loop (`experiment.train`, then evaluation and peers)\n\n" + md_table(
+        ["setting", "S", "epochs", "steps", "compile s", "train s", "ckpt/metrics/log s", "wall s", "train ms/step",
+         "all-in ms/step", "eval s", "peers s", "ms/epoch incl. eval", "full run s", "extrapolated"], rows)
+
+
+def grid_table(grid: dict, measured: dict | None) -> str:
+    """The projected grid per cell, and the measured grid where it ran."""
+    rows = [[c["cell"], c["class"], c["steps"], c["data_s"], c.get("compile_s"), c.get("train_s"), c.get("overhead_s"),
+             c["eval_s"], c["peers_s"], c["total_s"]] for c in grid["cells"]]
+    text = "### paper grid, projected\n\n" + md_table(
+        ["cell", "step class", "steps", "data s", "compile s", "train s", "loop s", "eval s", "peers s", "total s"], rows)
+    text += (f"\n\nprojected: {grid['total_s']:.1f} s = {grid['total_s'] / 60:.2f} min for {grid['models']} models"
+             f" (startup {grid['startup_s']:.1f} s; report/figures not included)")
+    if not grid["complete"]:
+        text += f"; INCOMPLETE, no step class for {', '.join(grid['unprojected'])}"
+    if measured:
+        text += (f"\nmeasured `experiments.reproduce`: {measured['wall_s']:.1f} s = {measured['wall_s'] / 60:.2f} min,"
+                 f" {measured['runs']} runs, exit {measured['returncode']}; sums "
+                 + ", ".join(f"{k} {v:.1f}" for k, v in measured["sums"].items()))
+    return text
+
+
+def format_report(results: dict) -> str:
+    """The whole benchmark as markdown: machine, step times, real loop, data, grid, memory, targets."""
+    m = results["machine"]
+    parts = [f"## benchmark ({'quick' if results['quick'] else 'full'})",
+             f"machine: {m['cpu']}, {m['cores']} cores, backend {m['backend']} x{m['device_count']} "
+             f"({m['device_kind']}), jax {m['jax']}, jaxlib {m['jaxlib']}, flax {m['flax']}, optax {m['optax']}; "
+             f"XLA_FLAGS={m['xla_flags']!r}; load avg {m['load_avg_start'][0]:.2f} -> {m['load_avg_end'][0]:.2f}"]
+    parts += [steps_table(n, s) for n, s in results["steps"].items()]
+    if results["real"]:
+        parts.append(real_table(results["real"]))
+    parts.append("### dataset simulation (`build_dataset`)\n\n" + md_table(
+        ["setting", "first call s", "second call s"], [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
+    if results.get("grid"):
+        parts.append(grid_table(results["grid"], results.get("grid_measured")))
+    mem = results.get("memory")
+    if mem:
+        parts.append(f"### memory\n\n{mem['setting']} {mem['seeds']} seeds: " + (
+            f"peak RSS {mem['peak_rss_mb']:.0f} MB (before compiling {mem['rss_before_mb']:.0f} MB), XLA "
+            + ", ".join(f"{k.replace('_size_in_bytes', '')} {v:.1f} MB" for k, v in mem["xla_mb"].items())
+            if "error" not in mem else f"failed: {mem['error']}"))
+    parts.append("### targets\n\n" + md_table(
+        ["target", "limit", "value", "met"], [[t["target"], t["limit"], t["value"], t["met"]] for t in results["targets"]]))
+    return "\n\n".join(parts)
+
+
+# ---------------------------------------------------------------- entry point
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="fewer seeds, steps and epochs: checks the harness")
+    parser.add_argument("--settings", default=",".join(SETTINGS), help=f"comma list of {sorted(SETTINGS)}")
+    parser.add_argument("--seeds", default=None, help="comma list of vmapped seed counts (default 1,2,5,10,20)")
+    parser.add_argument("--json", default=None, metavar="PATH", help="also write every number to PATH")
+    parser.add_argument("--measure-grid", action="store_true", help="also run and time experiments.reproduce (long)")
+    parser.add_argument("--skip", default="", help="comma list of parts to skip: real, grid, memory")
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides applied to every setting, e.g. train.seeds=4")
+    args = parser.parse_args(argv)
+    unknown = sorted(set(args.settings.split(",")) - set(SETTINGS))
+    skip = set(filter(None, args.skip.split(",")))
+    if unknown:
+        parser.error(f"--settings: unknown {unknown}; allowed: {sorted(SETTINGS)}")
+    if skip - {"real", "grid", "memory"}:
+        parser.error(f"--skip: unknown {sorted(skip - {'real', 'grid', 'memory'})}; allowed: real, grid, memory")
+    return args
+
+
+def make_plan(args: argparse.Namespace) -> Plan:
+    """The measurement plan of the command line."""
+    plan = QUICK if args.quick else Plan()
+    if args.seeds:
+        plan = dataclasses.replace(plan, seeds=tuple(int(s) for s in args.seeds.split(",")))
+    return plan
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Every measurement the command line asks for, as one JSON-able dict."""
+    plan, skip = make_plan(args), set(filter(None, args.skip.split(",")))
+    results = {"machine": machine_info(), "quick": args.quick, "plan": dataclasses.asdict(plan),
+               "overrides": list(args.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}}
+    settings = {}
+    for name in args.settings.split(","):
+        cfg = compose([*SETTINGS[name], *args.overrides])
+        settings[name], results["data"][name] = prepare(name, cfg)
+        results["settings"][name] = {"overrides": list(SETTINGS[name]), "seeds": cfg.train.seeds,
+                                     "epochs": cfg.train.epochs, "shape": shape_key(settings[name].step_cfg)}
+        print(f"[benchmark] {name}: step times for S = {plan.seeds}", file=sys.stderr, flush=True)
+        results["steps"][name] = measure_steps(settings[name], plan)
+        if "real" not in skip:
+            print(f"[benchmark] {name}: the real training loop", file=sys.stderr, flush=True)
+            results["real"][name] = real_run(settings[name], plan)
+    if "grid" not in skip:
+        print("[benchmark] grid: data, evaluation and peers per cell", file=sys.stderr, flush=True)
+        results["grid"] = project_grid(step_classes(settings, results["steps"], results["real"]), args.overrides)
+    if args.measure_grid:
+        print("[benchmark] grid: running experiments.reproduce", file=sys.stderr, flush=True)
+        results["grid_measured"] = measure_grid(args.overrides)
+    if "memory" not in skip and "vdp" in settings:
+        print(f"[benchmark] memory: vdp {plan.memory_seeds} seeds in a subprocess", file=sys.stderr, flush=True)
+        results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, args.overrides)
+    results["machine"] |= {"load_avg_end": list(os.getloadavg()), "peak_rss_mb": _rss_mb()}
+    results["targets"] = check_targets(results)
+    return results
+
+
+def main(argv=None) -> int:
+    """Run the benchmark, print the table, and write `--json PATH` if asked."""
+    args = parse_args(argv)
+    results = run(args)
+    print(format_report(results))
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+        print(f"wrote {args.json}")
+    return 0

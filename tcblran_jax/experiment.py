@@ -230,6 +230,10 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
         t2 = time.perf_counter()
         results["peers"] = eval_lib.evaluate_peers(dataset, cfg.peers)
         timing["peers_s"] = time.perf_counter() - t2
+        from tcblran_jax import plots
+
+        plots.error_vs_time({cfg.model.name: results["evaluation"]["error_vs_time"]}, dataset.dt,
+                            os.path.join(out_dir, "error_vs_time"), title=f"{dataset.info['system']}: error vs time")
         summary = results["evaluation"]["summary"]
         log.info("%s error over %d ICs x %d seeds: mean %.4g median %.4g", dataset.info["split"],
                  dataset.eval_y.shape[0], cfg.train.seeds, summary["mean"] or float("nan"), summary["median"] or float("nan"))

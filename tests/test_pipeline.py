@@ -1,0 +1,97 @@
+"""End to end: the reproduce pipeline on a shrunk grid, predict round trip, a user's own file."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from tcblran_jax import config as config_lib
+from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import experiment
+from tcblran_jax.systems import random_control, simulate, vdp
+
+from tests.helpers import SMALL, cli
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("repro")
+    proc = cli("experiments.reproduce", "--out", str(out), "--systems", "pendulum", "--noises", "clean,20db",
+               *SMALL, "train.epochs=10", timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def test_reproduce_writes_every_output(grid):
+    for name in ("summary.json", "summary.md"):
+        assert (grid / name).stat().st_size > 0
+    for stem in ("error_boxplots", "error_vs_time_pendulum", "trajectory_pendulum"):
+        for ext in ("png", "pdf"):
+            assert (grid / "figures" / f"{stem}.{ext}").stat().st_size > 1000
+    summary = json.loads((grid / "summary.json").read_text())
+    assert set(summary["table"]) == {"pendulum/clean", "pendulum/20db"}
+    for entry in summary["table"].values():
+        assert set(entry["models"]) == {"blran", "tcblran"}
+        assert "dmdc" in entry["peers"]
+    for run in ("pendulum_clean_blran", "pendulum_clean_tcblran", "pendulum_20db_blran", "pendulum_20db_tcblran"):
+        for name in ("results.json", "metrics.jsonl", "timing.json", "error_vs_time.png"):
+            assert (grid / "runs" / run / name).exists(), (run, name)
+    md = (grid / "summary.md").read_text()
+    assert "| pendulum/clean |" in md and "| pendulum/20db |" in md
+
+
+def test_reproduce_reuses_finished_runs(grid):
+    before = {p: os.path.getmtime(grid / "runs" / p / "metrics.jsonl") for p in os.listdir(grid / "runs")}
+    proc = cli("experiments.reproduce", "--out", str(grid), "--systems", "pendulum", "--noises", "clean",
+               "--models", "tcblran", *SMALL, "train.epochs=10", timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert os.path.getmtime(grid / "runs" / "pendulum_clean_tcblran" / "metrics.jsonl") == before["pendulum_clean_tcblran"]
+
+
+def test_predict_round_trips_the_runs_own_test_set(grid, tmp_path):
+    run_dir = grid / "runs" / "pendulum_20db_tcblran"
+    results = json.loads((run_dir / "results.json").read_text())
+    dataset = experiment.build_dataset(config_lib.to_config(results["config"]))
+    np.savez(tmp_path / "in.npz", y0=dataset.eval_y[:, 0], u=dataset.eval_u)
+    proc = cli("experiments.predict", f"run_dir={run_dir}", f"input={tmp_path / 'in.npz'}",
+               f"output={tmp_path / 'out.npz'}")
+    assert proc.returncode == 0, proc.stderr
+    with np.load(tmp_path / "out.npz") as out:
+        y, y_mean = out["y"], out["y_mean"]
+    assert y.shape == (2, 30, 250, 64) and y_mean.shape == (30, 250, 64)
+    errors, _ = eval_lib.trajectory_errors(y, dataset.eval_y[None], dataset.state_basis)
+    expected = np.array([s["per_ic"] for s in results["evaluation"]["per_seed"]])
+    np.testing.assert_allclose(errors, expected, rtol=1e-6)
+
+
+def test_predict_refuses_bad_input(grid, tmp_path):
+    run_dir = grid / "runs" / "pendulum_clean_blran"
+    np.savez(tmp_path / "bad.npz", y0=np.zeros((3, 5)), u=np.zeros((3, 10, 1)))
+    proc = cli("experiments.predict", f"run_dir={run_dir}", f"input={tmp_path / 'bad.npz'}",
+               f"output={tmp_path / 'out.npz'}")
+    assert proc.returncode == 2 and "y0: 5 channels" in proc.stderr
+    assert not (tmp_path / "out.npz").exists()
+
+
+def test_from_file_trains_and_evaluates_on_the_files_test_arrays(tmp_path):
+    rng = np.random.default_rng(0)
+    system = vdp()
+    import jax
+
+    u = np.asarray(random_control(jax.random.key(3), 199, 1, u_max=0.15))
+    x = simulate(system, [1.0, 0.0], u, 0.1)
+    ics = x[-4:]
+    tu = rng.uniform(-0.15, 0.15, (4, 49, 1))
+    tx = simulate(system, ics, tu, 0.1)
+    path = tmp_path / "traj.npz"
+    np.savez(path, y=x, u=u, dt=0.1, test_y0=ics, test_u=tu, test_y=tx)
+    out = tmp_path / "run"
+    proc = cli("experiments.run", "system=from_file", f"data.path={path}", *SMALL, "train.epochs=20",
+               "train.batch_size=32", "model.k_m=8", f"out_dir={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    assert results["data"]["obs_dim"] == 2 and results["data"]["n_train"] == 200
+    per_seed = results["evaluation"]["per_seed"]
+    assert len(per_seed) == 2 and all(len(s["per_ic"]) == 4 for s in per_seed)
+    assert all(np.isfinite(s["mean"]) for s in per_seed)

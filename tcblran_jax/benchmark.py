@@ -32,6 +32,7 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import experiment
+from tcblran_jax import model as model_lib
 from tcblran_jax import report
 from tcblran_jax import train as train_lib
 
@@ -105,6 +106,7 @@ def machine_info() -> dict:
         "backend": jax.default_backend(), "device_count": len(devices),
         "device_kind": devices[0].device_kind, "platform": platform.platform(),
         "python": platform.python_version(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "x64": bool(jax.config.jax_enable_x64),
         **{name: _version(name) for name in ("jax", "jaxlib", "flax", "optax", "numpy")},
         "load_avg_start": list(os.getloadavg()),
     }
@@ -152,16 +154,21 @@ def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
 # ---------------------------------------------------------------- the compiled chunk
 
 
-def place(setting: Setting, num_seeds: int, seed_slice: slice | None = None):
-    """`(state, windows, devices)` for `num_seeds` seeds, sharded exactly as `experiment.train` does.
-
-    `seed_slice` keeps only those seeds of the `num_seeds` stacked ones (a single-seed program).
-    """
-    horizon = setting.step_cfg.weights.horizon
+def init_host(setting: Setting, num_seeds: int) -> dict:
+    """The stacked initial states of seeds `0 .. num_seeds-1` as host arrays (`train.init_seeds`)."""
     init_keys, shuffle_keys = train_lib.seed_keys(setting.cfg.train.seed, num_seeds)
-    state = train_lib.init_seeds(init_keys, shuffle_keys, cfg=setting.step_cfg)
-    if seed_slice is not None:
-        state = jax.tree.map(lambda x: np.asarray(x)[seed_slice], state)
+    return jax.tree.map(np.asarray, train_lib.init_seeds(init_keys, shuffle_keys, cfg=setting.step_cfg))
+
+
+def seed_slice(host_state: dict, seeds: slice) -> dict:
+    """Some seeds of stacked host states (seed s has the same keys whatever the seed count)."""
+    return jax.tree.map(lambda x: x[seeds], host_state)
+
+
+def place(setting: Setting, host_state: dict):
+    """`(state, windows, devices)` for stacked host states, sharded exactly as `experiment.train` does."""
+    horizon = setting.step_cfg.weights.horizon
+    state = jax.tree.map(jnp.asarray, host_state)
     count = jax.tree.leaves(state)[0].shape[0]
     mesh = train_lib.seed_mesh(count, setting.cfg.train.devices)
     windows = train_lib.replicate(train_lib.windows_to_device(setting.windows, horizon), mesh)
@@ -221,19 +228,22 @@ def chunk_shape(setting: Setting, plan: Plan) -> tuple[int, int, int]:
     return num_epochs, steps_per_call, calls
 
 
-def measure_vmapped(setting: Setting, num_seeds: int, plan: Plan) -> dict:
-    """Compile and time the `num_seeds`-seed vmapped chunk."""
+def measure_vmapped(setting: Setting, host_state: dict, plan: Plan, compiled=None) -> dict:
+    """Compile (unless given `(compiled, compile times)`) and time the vmapped chunk of stacked seeds."""
     num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
-    state, windows, devices = place(setting, num_seeds)
-    compiled, compile_times = compile_chunk(setting.step_cfg, state, windows, num_epochs)
+    state, windows, devices = place(setting, host_state)
+    num_seeds = jax.tree.leaves(host_state)[0].shape[0]
+    compiled, compile_times = compiled or compile_chunk(setting.step_cfg, state, windows, num_epochs)
     times = time_chunks(compiled, [state], windows, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
     return {"seeds": num_seeds, "devices": devices, **compile_times, **_stats_ms(times, steps_per_call)}
 
 
-def measure_loop(setting: Setting, num_seeds: int, compiled_single, plan: Plan) -> dict:
-    """Time `num_seeds` single-seed programs called one after another per chunk (time summed)."""
+def measure_loop(setting: Setting, host_state: dict, compiled_single, plan: Plan) -> dict:
+    """Time each seed of stacked states as its own single-seed program, one after another per chunk
+    (time summed)."""
     num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
-    placed = [place(setting, num_seeds, slice(s, s + 1)) for s in range(num_seeds)]
+    num_seeds = jax.tree.leaves(host_state)[0].shape[0]
+    placed = [place(setting, seed_slice(host_state, slice(s, s + 1))) for s in range(num_seeds)]
     states, windows = [p[0] for p in placed], placed[0][1]
     times = time_chunks(compiled_single, states, windows, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
     return {"seeds": num_seeds, **_stats_ms(times, steps_per_call)}
@@ -241,13 +251,15 @@ def measure_loop(setting: Setting, num_seeds: int, compiled_single, plan: Plan) 
 
 def measure_steps(setting: Setting, plan: Plan) -> dict:
     """Vmapped and single-seed-loop step times for every seed count of `plan`, with compile times."""
-    num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
-    state, windows, _ = place(setting, 1)
+    num_epochs, steps_per_call, _ = chunk_shape(setting, plan)
+    host = init_host(setting, max(plan.seeds))
+    state, windows, _ = place(setting, seed_slice(host, slice(0, 1)))
     single, single_compile = compile_chunk(setting.step_cfg, state, windows, num_epochs)
     rows = []
     for s in plan.seeds:
-        vm = measure_vmapped(setting, s, plan)
-        loop = measure_loop(setting, s, single, plan)
+        stacked = seed_slice(host, slice(0, s))
+        vm = measure_vmapped(setting, stacked, plan, (single, single_compile) if s == 1 else None)
+        loop = measure_loop(setting, stacked, single, plan)
         rows.append({
             "seeds": s, "devices": vm["devices"], "vmapped": vm, "loop": loop,
             "ratio": vm["median_ms"] / loop["median_ms"], "per_seed_ms": vm["median_ms"] / s,
@@ -261,20 +273,45 @@ def measure_steps(setting: Setting, plan: Plan) -> dict:
 # ---------------------------------------------------------------- the real training loop
 
 
+COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+
+
+@contextlib.contextmanager
+def compile_clock():
+    """A dict that sums, while open, the seconds JAX spends tracing, lowering and compiling."""
+    totals = {"compile_s": 0.0, "compiles": 0}
+
+    def listener(event: str, duration: float, **_):
+        if event in COMPILE_EVENTS:
+            totals["compile_s"] += duration
+            totals["compiles"] += event == COMPILE_EVENTS[-1]
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield totals
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
 @contextlib.contextmanager
 def run_log(path: str):
     """Send the `tcblran_jax` logger to `path` at INFO, as a Hydra run does, for the duration."""
     logger = logging.getLogger("tcblran_jax")
     handler = logging.FileHandler(path)
     handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
-    old_level = logger.level
+    old = logger.level, logger.propagate
     logger.addHandler(handler)
     logger.setLevel(logging.INFO)
+    logger.propagate = False  # the file only: keep the benchmark's own output readable
     try:
         yield
     finally:
         logger.removeHandler(handler)
-        logger.setLevel(old_level)
+        logger.level, logger.propagate = old
         handler.close()
 
 
@@ -285,35 +322,59 @@ def evaluate_timed(setting: Setting, params, diverged) -> dict:
     return {"eval_s": eval_s, "peers_s": peers_s}
 
 
+def checkpoint_seconds(state, repeats: int = 3) -> float:
+    """Median wall seconds of one synchronous checkpoint save of `state` (the real loop's saver)."""
+    from tcblran_jax import checkpoint as ckpt_lib
+
+    with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp:
+        ckpts = ckpt_lib.Checkpoints(os.path.join(tmp, "checkpoints"))
+        times = [timed(ckpts.save, e + 1, state, {"epoch": e + 1})[1] for e in range(repeats)]
+        ckpts.close()
+    return statistics.median(times)
+
+
+def loop_counts(t: config_lib.TrainConfig) -> dict:
+    """How many chunks (compiled calls) and checkpoints `experiment.train` makes from epoch 0."""
+    ends = [min(e + t.log_every, t.epochs) for e in range(0, t.epochs, t.log_every)]
+    return {"chunks": len(ends), "checkpoints": sum(e % t.checkpoint_every == 0 or e == t.epochs for e in ends)}
+
+
 def real_run(setting: Setting, plan: Plan) -> dict:
     """`experiment.train` (checkpoints, metrics, logging) then evaluation and peers, timed.
 
     This is `experiment.train_and_evaluate` less the data build (timed apart) and the result files.
+    Its wall splits into the train-step compile and the train time (the loop's own timing dict),
+    other JAX compiles (state init, transfers: from JAX's compile events), and the rest
+    (checkpoints, metrics files, logging, host transfers).
     """
     epochs = plan.real_epochs or setting.cfg.train.epochs
     cfg = with_train(setting.cfg, epochs=epochs)
     jax.clear_caches()  # compile cold, as in a fresh process
     with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp, run_log(os.path.join(tmp, "run.log")):
-        (state, timing), wall = timed(experiment.train, cfg, setting.dataset, tmp)
+        with compile_clock() as clock:
+            (state, timing), wall = timed(experiment.train, cfg, setting.dataset, tmp)
     evals = evaluate_timed(setting, state["params"], state["diverged"])
     steps = epochs * timing["steps_per_epoch"]
-    chunks = math.ceil(epochs / cfg.train.log_every)
+    other_compile = max(clock["compile_s"] - timing["compile_s"], 0.0)
     out = {
-        "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, "chunks": chunks, "devices": timing["devices"],
-        "wall_s": wall, "compile_s": timing["compile_s"], "train_s": timing["train_s"],
-        "overhead_s": wall - timing["compile_s"] - timing["train_s"],
+        "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, **loop_counts(cfg.train),
+        "devices": timing["devices"], "wall_s": wall, "compile_s": timing["compile_s"], "train_s": timing["train_s"],
+        "other_compile_s": other_compile, "xla_compiles": clock["compiles"],
+        "rest_s": max(wall - timing["compile_s"] - timing["train_s"] - other_compile, 0.0),
+        "checkpoint_save_s": checkpoint_seconds(state),
         "train_ms_per_step": 1e3 * timing["train_s"] / steps,
-        "all_in_ms_per_step": 1e3 * (wall - timing["compile_s"]) / steps, **evals,
+        "all_in_ms_per_step": 1e3 * (wall - timing["compile_s"]) / steps,
+        "loop_ms_per_step": 1e3 * (wall - timing["compile_s"] - other_compile) / steps, **evals,
         "epoch_s": (wall + evals["eval_s"] + evals["peers_s"]) / epochs,
     }
     return out | full_run_estimate(out, setting.cfg.train.epochs)
 
 
 def full_run_estimate(run: dict, full_epochs: int) -> dict:
-    """A run of `full_epochs` from a measured run: compile and evaluation once, the rest scaled."""
+    """A run of `full_epochs` from a measured one: compiles and evaluation once, steps and the rest scaled."""
     scale = full_epochs / run["epochs"]
-    train = (run["wall_s"] - run["compile_s"]) * scale
-    full = run["compile_s"] + train + run["eval_s"] + run["peers_s"]
+    once = run["compile_s"] + run["other_compile_s"] + run["eval_s"] + run["peers_s"]
+    full = once + (run["train_s"] + run["rest_s"]) * scale
     return {"full_epochs": full_epochs, "full_run_s": full, "full_run_extrapolated": scale != 1,
             "full_epoch_s": full / full_epochs}
 
@@ -337,8 +398,8 @@ def step_classes(settings: dict, steps: dict, runs: dict) -> dict:
     for name, setting in settings.items():
         run = runs.get(name)
         if run is not None:
-            entry = {"step_s": run["train_s"] / run["steps"], "compile_s": run["compile_s"],
-                     "overhead_per_chunk_s": run["overhead_s"] / run["chunks"], "source": f"real run of {name}"}
+            entry = {"step_s": run["train_s"] / run["steps"], "compile_s": run["compile_s"] + run["other_compile_s"],
+                     "overhead_per_chunk_s": run["rest_s"] / run["chunks"], "source": f"real run of {name}"}
         else:
             row = next((r for r in steps.get(name, {}).get("rows", []) if r["seeds"] == setting.cfg.train.seeds), None)
             if row is None:
@@ -350,23 +411,27 @@ def step_classes(settings: dict, steps: dict, runs: dict) -> dict:
 
 
 def grid_cell(system: str, noise: str, model: str, overrides) -> dict:
-    """One grid cell's data build, evaluation and peers wall times, in a grid run's order."""
+    """One grid cell's data build, evaluation and peers wall times, in a grid run's order.
+
+    The evaluation scores seed 0's initial parameters repeated `train.seeds` times: the same cost
+    as scoring trained ones, without training or compiling the state init for every cell.
+    """
     cfg = compose([f"system={system}", f"noise={noise}", f"model={model}", *overrides])
     dataset, data_s = timed(experiment.build_dataset, cfg)
     step_cfg = experiment.step_config(cfg, dataset)
     setting = Setting(f"{system}_{noise}_{model}", cfg, dataset, step_cfg, None)
-    init_keys, shuffle_keys = train_lib.seed_keys(cfg.train.seed, cfg.train.seeds)
-    state = train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg)
-    evals = evaluate_timed(setting, state["params"], np.asarray(state["diverged"]))
+    params = model_lib.init_params(step_cfg.spec, jax.random.key(cfg.train.seed))  # eager: no per-cell compile
+    stacked = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], cfg.train.seeds, axis=0), params)
+    evals = evaluate_timed(setting, stacked, np.zeros(cfg.train.seeds, bool))
     return {
         "cell": setting.name, "key": shape_key(step_cfg), "seeds": cfg.train.seeds, "epochs": cfg.train.epochs,
-        "steps": cfg.train.epochs * step_cfg.num_blocks, "chunks": math.ceil(cfg.train.epochs / cfg.train.log_every),
+        "steps": cfg.train.epochs * step_cfg.num_blocks, "chunks": loop_counts(cfg.train)["chunks"],
         "data_s": data_s, **evals,
     }
 
 
 def project_cell(cell: dict, classes: dict) -> dict:
-    """A cell's projected wall: data + compile + steps x step time + loop overhead + eval + peers."""
+    """A cell's projected wall: data + compiles + steps x step time + loop overhead + eval + peers."""
     c = classes.get(cell["key"])
     if c is None:
         return cell | {"class": None, "total_s": None}
@@ -395,13 +460,18 @@ def project_grid(classes: dict, overrides) -> dict:
             "models": sum(c["seeds"] for c in cells)}
 
 
+def read_json(path: str):
+    with open(path) as f:
+        return json.load(f)
+
+
 def measure_grid(overrides) -> dict:
     """Run `python -m experiments.reproduce` into a temporary folder and time it (with its runs' timings)."""
     with tempfile.TemporaryDirectory(prefix="tcblran-grid-") as tmp:
         command = [sys.executable, "-m", "experiments.reproduce", "--out", tmp, *overrides]
         with open(os.path.join(tmp, "reproduce.log"), "w") as log:
             proc, wall = timed(subprocess.run, command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-        timings = [json.load(open(p)) for p in sorted(glob.glob(os.path.join(tmp, "runs", "*", experiment.TIMING)))]
+        timings = [read_json(p) for p in sorted(glob.glob(os.path.join(tmp, "runs", "*", experiment.TIMING)))]
         tail = open(os.path.join(tmp, "reproduce.log")).read()[-2000:] if proc.returncode else ""
     parts = ("data_s", "compile_s", "train_s", "eval_s", "peers_s")
     sums = {k: sum(t.get(k, 0.0) for t in timings) for k in parts}
@@ -412,15 +482,37 @@ def measure_grid(overrides) -> dict:
 
 
 def _rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    """This process's peak RSS since it started, in MiB (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _status_mb(field: str) -> float | None:
+    """`VmRSS`/`VmHWM` of /proc/self/status in MiB (None off Linux)."""
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) / 1024.0 for line in f if line.startswith(field + ":"))
+    except (OSError, StopIteration):
+        return None
+
+
+def reset_peak_rss() -> bool:
+    """Reset the kernel's RSS high-water mark (VmHWM) to the current RSS; False where unsupported."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
 
 
 def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
-    """Peak RSS of this process after compiling and running two chunks of `num_seeds` seeds."""
+    """Peak RSS of this process (all of it, and from after the data build) over compiling and
+    running two chunks of `num_seeds` seeds."""
     setting, _ = prepare(name, compose([*SETTINGS[name], *overrides]))
-    before = _rss_mb()
+    after_data, data_peak = _status_mb("VmRSS"), _rss_mb()
+    reset = reset_peak_rss()
     num_epochs = num_epochs or setting.cfg.train.log_every
-    state, windows, devices = place(setting, num_seeds)
+    state, windows, devices = place(setting, init_host(setting, num_seeds))
     compiled, compile_times = compile_chunk(setting.step_cfg, state, windows, num_epochs)
     for i in range(2):
         state, _ = call_chunk(compiled, state, windows, i * num_epochs)
@@ -429,7 +521,9 @@ def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -
                                                         "temp_size_in_bytes", "generated_code_size_in_bytes")
              if analysis is not None and hasattr(analysis, k)}
     return {"setting": name, "seeds": num_seeds, "devices": devices, "epochs_per_call": num_epochs,
-            "rss_before_mb": before, "peak_rss_mb": _rss_mb(), "xla_mb": sizes, **compile_times}
+            "rss_after_data_mb": after_data, "peak_rss_data_mb": data_peak,
+            "peak_rss_program_mb": _status_mb("VmHWM") if reset else None, "peak_rss_mb": _rss_mb(),
+            "xla_mb": sizes, **compile_times}
 
 
 def memory_subprocess(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
@@ -461,7 +555,8 @@ def check_targets(results: dict) -> list[dict]:
     ratio = ms / row["loop"]["median_ms"] if ms is not None and row else None
     compiles = [r["vmapped"]["compile_s"] for name, s in results["steps"].items() for r in s["rows"]
                 if r["seeds"] == results["settings"][name]["seeds"]]
-    grid = results.get("grid_measured", {}).get("wall_s") or results.get("grid", {}).get("total_s")
+    projected = results.get("grid", {})
+    grid = results.get("grid_measured", {}).get("wall_s") or (projected["total_s"] if projected.get("complete") else None)
     mem = results.get("memory", {}).get("peak_rss_mb")
     values = {
         "real_loop_ms_per_step": ms, "real_loop_vs_single_loop": ratio,
@@ -500,12 +595,17 @@ def steps_table(name: str, steps: dict) -> str:
 
 def real_table(real: dict) -> str:
     """The real training loop per setting."""
-    rows = [[n, r["seeds"], r["epochs"], r["steps"], r["compile_s"], r["train_s"], r["overhead_s"], r["wall_s"],
-             r["train_ms_per_step"], r["all_in_ms_per_step"], r["eval_s"], r["peers_s"], r["epoch_s"] * 1e3,
-             r["full_run_s"], r["full_run_extrapolated"]] for n, r in real.items()]
-    return "### real training loop (`experiment.train`, then evaluation and peers)\n\n" + md_table(
-        ["setting", "S", "epochs", "steps", "compile s", "train s", "ckpt/metrics/log s", "wall s", "train ms/step",
-         "all-in ms/step", "eval s", "peers s", "ms/epoch incl. eval", "full run s", "extrapolated"], rows)
+    rows = [[n, r["seeds"], r["epochs"], r["steps"], r["wall_s"], r["compile_s"], r["train_s"], r["other_compile_s"],
+             r["rest_s"], r["checkpoints"], r["checkpoint_save_s"], r["train_ms_per_step"], r["all_in_ms_per_step"],
+             r["loop_ms_per_step"],
+             r["eval_s"], r["peers_s"], r["epoch_s"] * 1e3, r["full_run_s"], r["full_run_extrapolated"]]
+            for n, r in real.items()]
+    return ("### real training loop (`experiment.train`, then evaluation and peers)\n\n"
+            "wall = step compile + train + other compiles (state init, transfers) + rest (checkpoints, metrics, "
+            "logging); all-in ms/step = (wall - step compile) / steps; no-compile ms/step = (train + rest) / steps\n\n" + md_table(
+                ["setting", "S", "epochs", "steps", "wall s", "step compile s", "train s", "other compiles s", "rest s",
+                 "ckpts", "s/ckpt", "train ms/step", "all-in ms/step", "no-compile ms/step", "eval s", "peers s", "ms/epoch incl. eval",
+                 "full run s", "extrapolated"], rows))
 
 
 def grid_table(grid: dict, measured: dict | None) -> str:
@@ -513,7 +613,7 @@ def grid_table(grid: dict, measured: dict | None) -> str:
     rows = [[c["cell"], c["class"], c["steps"], c["data_s"], c.get("compile_s"), c.get("train_s"), c.get("overhead_s"),
              c["eval_s"], c["peers_s"], c["total_s"]] for c in grid["cells"]]
     text = "### paper grid, projected\n\n" + md_table(
-        ["cell", "step class", "steps", "data s", "compile s", "train s", "loop s", "eval s", "peers s", "total s"], rows)
+        ["cell", "step class", "steps", "data s", "compiles s", "train s", "loop rest s", "eval s", "peers s", "total s"], rows)
     text += (f"\n\nprojected: {grid['total_s']:.1f} s = {grid['total_s'] / 60:.2f} min for {grid['models']} models"
              f" (startup {grid['startup_s']:.1f} s; report/figures not included)")
     if not grid["complete"]:
@@ -542,7 +642,9 @@ def format_report(results: dict) -> str:
     mem = results.get("memory")
     if mem:
         parts.append(f"### memory\n\n{mem['setting']} {mem['seeds']} seeds: " + (
-            f"peak RSS {mem['peak_rss_mb']:.0f} MB (before compiling {mem['rss_before_mb']:.0f} MB), XLA "
+            f"peak RSS of the process {mem['peak_rss_mb']:.0f} MB (data build {mem['peak_rss_data_mb']:.0f} MB); "
+            f"from after the data ({mem['rss_after_data_mb']:.0f} MB), compiling and running the program: "
+            f"{_f(mem['peak_rss_program_mb'], 0)} MB; XLA buffers "
             + ", ".join(f"{k.replace('_size_in_bytes', '')} {v:.1f} MB" for k, v in mem["xla_mb"].items())
             if "error" not in mem else f"failed: {mem['error']}"))
     parts.append("### targets\n\n" + md_table(
@@ -581,31 +683,42 @@ def make_plan(args: argparse.Namespace) -> Plan:
     return plan
 
 
+@contextlib.contextmanager
+def stage(results: dict, name: str, what: str):
+    """Announce a part on stderr and record its wall seconds under `results["bench_s"][name]`."""
+    print(f"[benchmark] {name}: {what}", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    yield
+    results["bench_s"][name] = time.perf_counter() - t0
+    print(f"[benchmark] {name}: done in {results['bench_s'][name]:.1f} s", file=sys.stderr, flush=True)
+
+
 def run(args: argparse.Namespace) -> dict:
     """Every measurement the command line asks for, as one JSON-able dict."""
     plan, skip = make_plan(args), set(filter(None, args.skip.split(",")))
     results = {"machine": machine_info(), "quick": args.quick, "plan": dataclasses.asdict(plan),
-               "overrides": list(args.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}}
+               "overrides": list(args.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "bench_s": {}}
     settings = {}
     for name in args.settings.split(","):
         cfg = compose([*SETTINGS[name], *args.overrides])
-        settings[name], results["data"][name] = prepare(name, cfg)
+        with stage(results, f"{name}/data", "dataset simulation"):
+            settings[name], results["data"][name] = prepare(name, cfg)
         results["settings"][name] = {"overrides": list(SETTINGS[name]), "seeds": cfg.train.seeds,
                                      "epochs": cfg.train.epochs, "shape": shape_key(settings[name].step_cfg)}
-        print(f"[benchmark] {name}: step times for S = {plan.seeds}", file=sys.stderr, flush=True)
-        results["steps"][name] = measure_steps(settings[name], plan)
+        with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, vmapped and looped"):
+            results["steps"][name] = measure_steps(settings[name], plan)
         if "real" not in skip:
-            print(f"[benchmark] {name}: the real training loop", file=sys.stderr, flush=True)
-            results["real"][name] = real_run(settings[name], plan)
+            with stage(results, f"{name}/real", "experiment.train, evaluation and peers"):
+                results["real"][name] = real_run(settings[name], plan)
     if "grid" not in skip:
-        print("[benchmark] grid: data, evaluation and peers per cell", file=sys.stderr, flush=True)
-        results["grid"] = project_grid(step_classes(settings, results["steps"], results["real"]), args.overrides)
+        with stage(results, "grid", "data, evaluation and peers of every cell"):
+            results["grid"] = project_grid(step_classes(settings, results["steps"], results["real"]), args.overrides)
     if args.measure_grid:
-        print("[benchmark] grid: running experiments.reproduce", file=sys.stderr, flush=True)
-        results["grid_measured"] = measure_grid(args.overrides)
+        with stage(results, "grid_measured", "python -m experiments.reproduce (long)"):
+            results["grid_measured"] = measure_grid(args.overrides)
     if "memory" not in skip and "vdp" in settings:
-        print(f"[benchmark] memory: vdp {plan.memory_seeds} seeds in a subprocess", file=sys.stderr, flush=True)
-        results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, args.overrides)
+        with stage(results, "memory", f"vdp, {plan.memory_seeds} seeds, in a subprocess"):
+            results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, args.overrides)
     results["machine"] |= {"load_avg_end": list(os.getloadavg()), "peak_rss_mb": _rss_mb()}
     results["targets"] = check_targets(results)
     return results

@@ -59,6 +59,9 @@ class ModelConfig:
     gamma_fwd: float = 1.0
     gamma_tc: float = 2.0
     tc_start_epoch: int = 0
+    reencode_every: int = 0  # evaluation/prediction: decode and re-encode every r steps (0: never, the paper)
+    gamma_stab: float = 0.0  # latent stability penalty weight (0: off, the paper)
+    stab_radius: float = 1.0  # penalise spectral norms of A~ + B~ u above this, u over the input range
 
 
 @dataclasses.dataclass
@@ -66,6 +69,7 @@ class TrainConfig:
     seeds: int = 10
     seed: int = 0  # model seeds are derived from this root
     epochs: int = 600
+    steps: Optional[int] = None  # training length in optimiser steps; overrides epochs when set
     batch_size: int = 32
     lr: float = 0.01
     lr_decay: float = 0.5
@@ -149,6 +153,9 @@ def validate(cfg: Config) -> Config:
         need(d.num_eval >= 1 and d.num_eval <= s.num_samples, f"data.num_eval={d.num_eval} must lie in [1, {s.num_samples}]")
     need(d.eval_steps >= 2, f"data.eval_steps={d.eval_steps} must be >= 2")
     need(t.epochs >= 1, f"train.epochs={t.epochs} must be >= 1")
+    need(t.steps is None or t.steps >= 1, f"train.steps={t.steps} must be >= 1 or null")
+    need(m.reencode_every >= 0, f"model.reencode_every={m.reencode_every} must be >= 0 (0: never)")
+    need(m.gamma_stab >= 0 and m.stab_radius > 0, "model.gamma_stab must be >= 0 and model.stab_radius > 0")
     need(t.seeds >= 1, f"train.seeds={t.seeds} must be >= 1")
     need(t.lr > 0, f"train.lr={t.lr} must be > 0")
     need(0 < t.lr_decay, f"train.lr_decay={t.lr_decay} must be > 0")

@@ -276,11 +276,16 @@ def load_trajectory_file(path: str, *, min_samples: int = 2) -> dict:
     if not os.path.isfile(path):
         raise DataError(f"data.path={path!r}: no such file")
     try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
+        arrays = read_npz(path)
     except Exception as err:  # a corrupt or non-npz file
         raise DataError(f"data.path={path!r}: not a readable .npz file ({err})") from None
     return validate_trajectory(arrays, min_samples=min_samples)
+
+
+def read_npz(path: str) -> dict:
+    """Every array of an `.npz` file, with the file closed even when it is corrupt."""
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
 
 
 def file_dataset(

@@ -12,17 +12,30 @@ from tcblran_jax import model as model_lib
 from tcblran_jax.data import Dataset, Scaler
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
-def _rollout_seeds(spec, params, y0, u):
-    per_ic = jax.vmap(functools.partial(model_lib.rollout, spec), in_axes=(None, 0, 0))
+@functools.partial(jax.jit, static_argnames=("spec", "reencode_every"))
+def _rollout_seeds(spec, params, y0, u, reencode_every=0):
+    one = functools.partial(model_lib.rollout, spec, reencode_every=reencode_every)
+    per_ic = jax.vmap(one, in_axes=(None, 0, 0))
     return jax.vmap(per_ic, in_axes=(0, None, None))(params, y0, u)
 
 
-def predict(spec: model_lib.ModelSpec, params, scaler: Scaler, y0: np.ndarray, u: np.ndarray) -> np.ndarray:
+def predict(spec: model_lib.ModelSpec, params, scaler: Scaler, y0: np.ndarray, u: np.ndarray,
+            *, reencode_every: int = 0) -> np.ndarray:
     """Raw `y0 (N, n)` under `u (N, K, m)` -> raw predictions `(S, N, K+1, n)` for stacked params."""
     y0_scaled = jnp.asarray(scaler.scale(np.asarray(y0, np.float64)), jnp.float32)
-    y_scaled = _rollout_seeds(spec, params, y0_scaled, jnp.asarray(u, jnp.float32))
+    y_scaled = _rollout_seeds(spec, params, y0_scaled, jnp.asarray(u, jnp.float32), reencode_every)
     return scaler.unscale(np.asarray(y_scaled, np.float64))
+
+
+def ensemble(y_hat_S: np.ndarray, diverged_S, how: str) -> np.ndarray:
+    """One prediction from the seeds that did not diverge: their `mean` or element-wise `median`."""
+    kept = ~np.asarray(diverged_S, bool)
+    members = y_hat_S[kept] if kept.any() else y_hat_S
+    if how == "mean":
+        return members.mean(axis=0)
+    if how == "median":
+        return np.median(members, axis=0)
+    raise ValueError(f"ensemble must be 'mean' or 'median', got {how!r}")
 
 
 def relative_error_vs_time(x_hat: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -36,7 +49,8 @@ def trajectory_errors(y_hat: np.ndarray, y: np.ndarray, state_basis: np.ndarray)
 
     Returns the time-averaged error `(...)` and the error vs time `(..., K)`.
     """
-    vs_time = relative_error_vs_time(y_hat @ state_basis, y @ state_basis)
+    with np.errstate(invalid="ignore", over="ignore"):  # a blown-up rollout scores inf, silently
+        vs_time = relative_error_vs_time(y_hat @ state_basis, y @ state_basis)
     return vs_time.mean(axis=-1), vs_time
 
 
@@ -71,7 +85,9 @@ def summarize(errors_SxN: np.ndarray, vs_time_SxNxK: np.ndarray, diverged_S: np.
     ]
     curves = vs_time_SxNxK[kept].reshape(-1, vs_time_SxNxK.shape[-1])
     if curves.size:
-        band = np.quantile(np.where(np.isfinite(curves), curves, np.inf), [0.05, 0.5, 0.95], axis=0)
+        with np.errstate(invalid="ignore"):
+            band = np.quantile(np.where(np.isfinite(curves), curves, np.inf), [0.05, 0.5, 0.95], axis=0)
+        band = np.where(np.isnan(band), np.inf, band)  # quantiles between inf values
     else:
         band = np.full((3, vs_time_SxNxK.shape[-1]), np.nan)
     return {
@@ -83,11 +99,21 @@ def summarize(errors_SxN: np.ndarray, vs_time_SxNxK: np.ndarray, diverged_S: np.
     }
 
 
-def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S) -> dict:
-    """Score stacked seeds on the dataset's clean evaluation trajectories (open loop from y_0)."""
-    y_hat = predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u)
+def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S, *, reencode_every: int = 0) -> dict:
+    """Score stacked seeds on the dataset's clean evaluation trajectories (open loop from y_0).
+
+    Besides each seed, the seed-mean and seed-median ensembles are scored (`"ensemble"`).
+    """
+    y_hat = predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u, reencode_every=reencode_every)
     errors, vs_time = trajectory_errors(y_hat, dataset.eval_y[None], dataset.state_basis)
-    return summarize(errors, vs_time, diverged_S)
+    out = summarize(errors, vs_time, diverged_S)
+    with np.errstate(all="ignore"):
+        out["ensemble"] = {
+            how: {"summary": _stats(e), "per_ic": _json_list(e)}
+            for how in ("mean", "median")
+            for e in [trajectory_errors(ensemble(y_hat, diverged_S, how), dataset.eval_y, dataset.state_basis)[0]]
+        }
+    return out
 
 
 def evaluate_peers(dataset: Dataset, names) -> dict:

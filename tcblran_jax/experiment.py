@@ -69,7 +69,8 @@ def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.
         raise config_lib.ConfigError(f"model.k_m={m.k_m} must be < the {n_train} training samples")
     return train_lib.StepConfig(
         spec=model_spec(cfg, dataset),
-        weights=losses_lib.LossWeights(m.k_m, m.k_tm, m.gamma_id, m.gamma_fwd, m.gamma_tc),
+        weights=losses_lib.LossWeights(m.k_m, m.k_tm, m.gamma_id, m.gamma_fwd, m.gamma_tc, m.gamma_stab,
+                                       m.stab_radius, float(np.max(np.abs(dataset.u_train)))),
         batch_size=t.batch_size, num_blocks=data_lib.num_blocks(n_train, t.batch_size),
         tc_start_epoch=m.tc_start_epoch, lr=t.lr, lr_decay=t.lr_decay, decay_epochs=tuple(t.decay_epochs),
         weight_decay=t.weight_decay, grad_clip=t.grad_clip,
@@ -115,6 +116,13 @@ def _metric_lines(metrics: dict, first_epoch: int, lr_of_epoch) -> list[str]:
         row.update({k: [None if not math.isfinite(x) else float(x) for x in v[:, e]] for k, v in host.items()})
         lines.append(json.dumps(row))
     return lines
+
+
+def num_epochs(cfg: config_lib.Config, steps_per_epoch: int) -> int:
+    """Training length in epochs: `train.epochs`, or `train.steps` optimiser steps rounded up to epochs."""
+    if cfg.train.steps is None:
+        return cfg.train.epochs
+    return -(-cfg.train.steps // steps_per_epoch)
 
 
 def _restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like, out_dir: str):
@@ -168,9 +176,10 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     steps_per_epoch = step_cfg.num_blocks
     schedule = lambda e: float(step_cfg.lr * step_cfg.lr_decay ** sum(e >= d for d in step_cfg.decay_epochs if d > 0))
     timing = {"compile_s": 0.0, "train_s": 0.0, "devices": len(mesh.devices), "steps_per_epoch": steps_per_epoch}
+    epochs = num_epochs(cfg, steps_per_epoch)
     epoch = start
-    while epoch < t_cfg.epochs:
-        n = min(t_cfg.log_every, t_cfg.epochs - epoch)
+    while epoch < epochs:
+        n = min(t_cfg.log_every, epochs - epoch)
         t0 = time.perf_counter()
         compiled = train_lib.run_epochs_seeds.lower(state, windows, jnp.int32(epoch), cfg=step_cfg, num_epochs=n).compile()
         t1 = time.perf_counter()
@@ -182,13 +191,13 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
         lines += _metric_lines(metrics, epoch, schedule)
         epoch += n
         ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
-        if epoch % t_cfg.checkpoint_every == 0 or epoch == t_cfg.epochs:
+        if epoch % t_cfg.checkpoint_every == 0 or epoch == epochs:
             ckpts.save(epoch, state, {"epoch": epoch, "fingerprint": fp})
         loss = np.asarray(metrics["loss"][:, -1])
         diverged = np.asarray(state["diverged"])
         log.info(
             "epoch %4d/%d  loss median %.4g [%.4g, %.4g]  id %.3g fwd %.3g tc %.3g  %.0f steps/s  diverged %d",
-            epoch, t_cfg.epochs, np.nanmedian(loss), np.nanmin(loss), np.nanmax(loss),
+            epoch, epochs, np.nanmedian(loss), np.nanmin(loss), np.nanmax(loss),
             *(float(np.nanmedian(np.asarray(metrics[k][:, -1]))) for k in ("loss/id", "loss/fwd", "loss/tc")),
             n * steps_per_epoch / max(t2 - t1, 1e-9), int(diverged.sum()),
         )
@@ -225,7 +234,8 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
     }
     if dataset.eval_y is not None:
         t1 = time.perf_counter()
-        results["evaluation"] = eval_lib.evaluate(spec, state["params"], dataset, state["diverged"])
+        results["evaluation"] = eval_lib.evaluate(spec, state["params"], dataset, state["diverged"],
+                                                  reencode_every=cfg.model.reencode_every)
         timing["eval_s"] = time.perf_counter() - t1
         t2 = time.perf_counter()
         results["peers"] = eval_lib.evaluate_peers(dataset, cfg.peers)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -17,6 +18,9 @@ class LossWeights:
     gamma_id: float = 1.0
     gamma_fwd: float = 1.0
     gamma_tc: float = 2.0
+    gamma_stab: float = 0.0  # latent stability penalty (0: off, the paper's loss)
+    stab_radius: float = 1.0
+    u_bound: float = 0.15  # the penalty checks u in {-u_bound, 0, u_bound}^m's corners and centre
 
     @property
     def horizon(self) -> int:
@@ -59,9 +63,20 @@ def consistency_loss(z, mask, k_tm: int):
         w = ((p >= q)[:, None] & (ks <= k_tm - q)[None, :] & mask[:, ks]).astype(err.dtype)
         count = jnp.sum(w, axis=0)
         per_k = _safe_mean(jnp.sum(err * w, axis=0), count)
-        return _safe_mean(jnp.sum(per_k), jnp.sum(count > 0))
+        return _safe_mean(jnp.sum(per_k), jnp.sum(count > 0)), jnp.any(count > 0)
 
-    return 0.5 * jnp.mean(jax.vmap(per_offset)(jnp.arange(1, k_tm)))
+    l_q, has_terms = jax.vmap(per_offset)(jnp.arange(1, k_tm))
+    return 0.5 * _safe_mean(jnp.sum(l_q), jnp.sum(has_terms))
+
+
+def stability_penalty(params, u_bound: float, radius: float):
+    """`sum_u relu(||A~ + sum_i B~_i u_i||_2 - radius)^2` over u = 0 and the corners of the input box."""
+    m = params["B"].shape[0]
+    corners = jnp.array(list(itertools.product((-1.0, 1.0), repeat=m)), params["A"].dtype) * u_bound
+    us = jnp.concatenate([jnp.zeros((1, m), corners.dtype), corners])
+    mats = params["A"] + jnp.einsum("cm,mij->cij", us, params["B"])
+    norms = jnp.linalg.norm(mats, ord=2, axis=(-2, -1))
+    return jnp.sum(jnp.square(jax.nn.relu(norms - radius)))
 
 
 def total_loss(spec: model_lib.ModelSpec, params, batch, weights: LossWeights, tc_on=True):
@@ -79,4 +94,8 @@ def total_loss(spec: model_lib.ModelSpec, params, batch, weights: LossWeights, t
     l_tc = consistency_loss(z, mask, weights.k_tm)
     gamma_tc = jnp.where(tc_on, weights.gamma_tc, 0.0)
     loss = weights.gamma_id * l_id + weights.gamma_fwd * l_fwd + gamma_tc * l_tc
-    return loss, {"loss/id": l_id, "loss/fwd": l_fwd, "loss/tc": l_tc}
+    terms = {"loss/id": l_id, "loss/fwd": l_fwd, "loss/tc": l_tc}
+    if weights.gamma_stab > 0:  # static: the paper's loss is traced without it
+        terms["loss/stab"] = stability_penalty(params, weights.u_bound, weights.stab_radius)
+        loss = loss + weights.gamma_stab * terms["loss/stab"]
+    return loss, terms

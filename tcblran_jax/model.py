@@ -101,7 +101,8 @@ def decode(spec: ModelSpec, params: Params, z: jax.Array) -> jax.Array:
 
 def step_matrix(spec: ModelSpec, params: Params, u: jax.Array) -> jax.Array:
     """The latent transition matrix for input `u (..., m)`: `(..., N_l, N_l)`."""
-    generator = params["A"] + jnp.einsum("...m,mij->...ij", u, params["B"])
+    a = jnp.expand_dims(params["A"], tuple(range(u.ndim - 1)))
+    generator = a + jnp.einsum("...m,mij->...ij", u, params["B"])
     if spec.discretization == "euler":
         return generator
     return jax.vmap(jax.scipy.linalg.expm)(
@@ -132,9 +133,27 @@ def latent_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array)
     return jnp.concatenate([z0[..., None, :], jnp.moveaxis(zs, 0, -2)], axis=-2)
 
 
-def rollout(spec: ModelSpec, params: Params, y0: jax.Array, u: jax.Array) -> jax.Array:
+def reencoded_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array, every: int) -> jax.Array:
+    """Like `latent_rollout`, but the latent state is decoded and re-encoded every `every` steps."""
+    u_steps = jnp.moveaxis(u, -2, 0)
+
+    def body(carry, u_k):
+        z, k = carry
+        z_next = latent_step(spec, params, z, u_k)
+        z_next = jnp.where((k + 1) % every == 0, encode(spec, params, decode(spec, params, z_next)), z_next)
+        return (z_next, k + 1), z_next
+
+    _, zs = jax.lax.scan(body, (z0, jnp.zeros((), jnp.int32)), u_steps)
+    return jnp.concatenate([z0[..., None, :], jnp.moveaxis(zs, 0, -2)], axis=-2)
+
+
+def rollout(spec: ModelSpec, params: Params, y0: jax.Array, u: jax.Array, *, reencode_every: int = 0) -> jax.Array:
     """Open-loop prediction: scaled `y0 (..., n)` under `u (..., K, m)` -> `(..., K+1, n)`.
 
-    Index 0 is the reconstruction of `y0`.
+    Index 0 is the reconstruction of `y0`. `reencode_every=r > 0` decodes and re-encodes the
+    latent state every r steps (0, the paper's rollout, never does).
     """
-    return decode(spec, params, latent_rollout(spec, params, encode(spec, params, y0), u))
+    z0 = encode(spec, params, y0)
+    if reencode_every > 0:
+        return decode(spec, params, reencoded_rollout(spec, params, z0, u, reencode_every))
+    return decode(spec, params, latent_rollout(spec, params, z0, u))

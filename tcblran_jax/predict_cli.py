@@ -11,7 +11,7 @@ from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import experiment
 from tcblran_jax.config import ConfigError
-from tcblran_jax.data import DataError, _numeric, _rank
+from tcblran_jax.data import DataError, _numeric, _rank, read_npz
 
 _KEYS = ("run_dir", "input", "output")
 
@@ -35,8 +35,7 @@ def load_inputs(path: str, obs_dim: int, input_dim: int) -> tuple[np.ndarray, np
     if not os.path.isfile(path):
         raise DataError(f"input={path!r}: no such file")
     try:
-        with np.load(path, allow_pickle=False) as f:
-            arrays = {k: f[k] for k in f.files}
+        arrays = read_npz(path)
     except Exception as err:
         raise DataError(f"input={path!r}: not a readable .npz file ({err})") from None
     for k in ("y0", "u"):
@@ -55,7 +54,7 @@ def load_inputs(path: str, obs_dim: int, input_dim: int) -> tuple[np.ndarray, np
 def run(args: dict) -> dict:
     spec, params, scaler, results = experiment.load_run(args["run_dir"])
     y0, u = load_inputs(args["input"], spec.obs_dim, spec.input_dim)
-    y = eval_lib.predict(spec, params, scaler, y0, u)
+    y = eval_lib.predict(spec, params, scaler, y0, u, reencode_every=results["config"]["model"]["reencode_every"])
     diverged = {d["seed"] for d in results["diverged"]}
     kept = [s for s in range(y.shape[0]) if s not in diverged] or list(range(y.shape[0]))
     out = {"y": y, "y_mean": y[kept].mean(axis=0), "seeds_in_mean": np.asarray(kept)}

@@ -200,6 +200,7 @@ def test_simulated_dataset_test_ics_are_dataset_tail(pendulum_test_dataset):
     assert ds.eval_y.shape == (30, 250, 64) and ds.eval_u.shape == (30, 249, 1)
 
     # the full 2200-sample trajectory, simulated independently under the dataset's control signal
+    # (the data key is split in 5 and the second part draws the control; checked below through u_train)
     u_full = np.asarray(random_control(jax.random.split(jax.random.key(0), 5)[1], 2199, 1, u_max=0.15), np.float64)
     x_full = simulate(make_system("pendulum"), [0.8, 0.0], u_full, 0.1)
     assert x_full.shape == (2200, 2)

@@ -88,7 +88,6 @@ def test_chunk_is_compiled_once_for_a_shape(state3, monkeypatch):
     # the chunks trained: the losses went down from chunk to chunk
     assert np.all(np.asarray(m3["loss"])[:, -1] < np.asarray(m1["loss"])[:, 0])
     # and a different chunk length is a different program (the trace counter does see traces)
-    monkeypatch.setattr(train_lib, "run_epochs", counting)
     train_lib.run_epochs_seeds(state, WINDOWS, jnp.int32(9), cfg=CFG, num_epochs=1)
     assert len(traces) == count + 1
 

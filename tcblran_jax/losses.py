@@ -74,7 +74,7 @@ def stability_penalty(params, u_bound: float, radius: float):
     m = params["B"].shape[0]
     corners = jnp.array(list(itertools.product((-1.0, 1.0), repeat=m)), params["A"].dtype) * u_bound
     us = jnp.concatenate([jnp.zeros((1, m), corners.dtype), corners])
-    mats = params["A"] + jnp.einsum("cm,mij->cij", us, params["B"])
+    mats = params["A"][None] + jnp.einsum("cm,mij->cij", us, params["B"])
     norms = jnp.linalg.norm(mats, ord=2, axis=(-2, -1))
     return jnp.sum(jnp.square(jax.nn.relu(norms - radius)))
 

@@ -1,0 +1,92 @@
+"""Options beyond the paper's recipe: each has a known-answer test and leaves the default untouched."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tcblran_jax import config as config_lib
+from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import experiment
+from tcblran_jax import losses as losses_lib
+from tcblran_jax import model as model_lib
+
+SPEC = model_lib.ModelSpec(obs_dim=6, input_dim=2, latent_dim=4, hidden=8)
+
+
+@pytest.fixture
+def params():
+    return model_lib.init_params(SPEC, jax.random.key(1))
+
+
+def _inputs(k=9, n=3):
+    rng = np.random.default_rng(0)
+    return jnp.asarray(rng.normal(size=(n, 6)), jnp.float32), jnp.asarray(rng.uniform(-0.15, 0.15, (n, k, 2)), jnp.float32)
+
+
+def test_default_rollout_is_the_papers_bit_for_bit(params):
+    y0, u = _inputs()
+    plain = model_lib.decode(SPEC, params, model_lib.latent_rollout(SPEC, params, model_lib.encode(SPEC, params, y0), u))
+    np.testing.assert_array_equal(model_lib.rollout(SPEC, params, y0, u), plain)
+    np.testing.assert_array_equal(model_lib.rollout(SPEC, params, y0, u, reencode_every=50), plain)  # r > K
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_reencoding_matches_a_python_loop(params, every):
+    y0, u = _inputs()
+    z = model_lib.encode(SPEC, params, y0)
+    ys = [model_lib.decode(SPEC, params, z)]
+    for k in range(u.shape[1]):
+        z = model_lib.latent_step(SPEC, params, z, u[:, k])
+        if (k + 1) % every == 0:
+            z = model_lib.encode(SPEC, params, model_lib.decode(SPEC, params, z))
+        ys.append(model_lib.decode(SPEC, params, z))
+    expected = jnp.stack(ys, axis=1)
+    np.testing.assert_allclose(model_lib.rollout(SPEC, params, y0, u, reencode_every=every), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_ensembles_are_the_mean_and_median_of_the_kept_seeds():
+    y = np.random.default_rng(0).normal(size=(4, 3, 5, 2))
+    y[2] = 1e9  # a diverged seed must not enter
+    diverged = np.array([False, False, True, False])
+    np.testing.assert_array_equal(eval_lib.ensemble(y, diverged, "mean"), y[[0, 1, 3]].mean(axis=0))
+    np.testing.assert_array_equal(eval_lib.ensemble(y, diverged, "median"), np.median(y[[0, 1, 3]], axis=0))
+    with pytest.raises(ValueError, match="ensemble"):
+        eval_lib.ensemble(y, diverged, "mode")
+
+
+def test_stability_penalty_known_answer():
+    a = jnp.diag(jnp.array([1.2, 0.5, 0.1, 0.0]))
+    b = jnp.zeros((1, 4, 4)).at[0, 0, 0].set(1.0)  # ||A + u B||_2 = 1.2 + u for u >= -0.7
+    got = losses_lib.stability_penalty({"A": a, "B": b}, u_bound=0.1, radius=1.0)
+    expected = 0.2**2 + 0.1**2 + 0.3**2  # u = 0, -0.1, +0.1
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    stable = losses_lib.stability_penalty({"A": 0.5 * jnp.eye(4), "B": b}, u_bound=0.1, radius=1.0)
+    assert float(stable) == 0.0
+
+
+def test_stability_penalty_is_off_by_default_and_added_when_on(params):
+    rng = np.random.default_rng(0)
+    batch = {"y": jnp.asarray(rng.normal(size=(5, 4, 6)), jnp.float32),
+             "u": jnp.asarray(rng.uniform(-0.1, 0.1, (5, 3, 2)), jnp.float32), "mask": jnp.ones((5, 4), bool)}
+    w = losses_lib.LossWeights(k_m=3, k_tm=2)
+    base, terms = losses_lib.total_loss(SPEC, params, batch, w)
+    assert "loss/stab" not in terms
+    big = dict(params, A=3.0 * params["A"])
+    on = dataclasses.replace(w, gamma_stab=2.0, u_bound=0.1)
+    loss_on, terms_on = losses_lib.total_loss(SPEC, big, batch, on)
+    loss_off, _ = losses_lib.total_loss(SPEC, big, batch, w)
+    assert float(terms_on["loss/stab"]) > 0
+    np.testing.assert_allclose(loss_on, loss_off + 2.0 * terms_on["loss/stab"], rtol=1e-6)
+
+
+def test_training_length_in_steps(compose):
+    cfg = compose(["train.steps=10"])
+    assert experiment.num_epochs(cfg, steps_per_epoch=4) == 3
+    assert experiment.num_epochs(compose([]), steps_per_epoch=4) == 600
+    with pytest.raises(config_lib.ConfigError, match="train.steps"):
+        config_lib.validate(compose(["train.steps=0"]))
+    with pytest.raises(config_lib.ConfigError, match="model.reencode_every"):
+        config_lib.validate(compose(["model.reencode_every=-1"]))

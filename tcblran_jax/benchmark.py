@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +36,7 @@ from tcblran_jax import experiment
 from tcblran_jax import model as model_lib
 from tcblran_jax import report
 from tcblran_jax import train as train_lib
+from tcblran_jax.cli import refuse_bad_input
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), os.pardir))
 CONF_DIR = os.path.join(REPO, "conf")
@@ -59,7 +61,7 @@ class Plan:
     seeds: tuple[int, ...] = (1, 2, 5, 10, 20)
     chunk_epochs: int | None = None  # None: the config's train.log_every (the real loop's chunk)
     min_steps: int = 200
-    min_calls: int = 8
+    min_calls: int = 5
     warmup_calls: int = 1
     real_epochs: int | None = None  # None: the config's train.epochs
     memory_seeds: int = 20
@@ -140,6 +142,34 @@ def timed(fn, *args, **kwargs):
     return out, time.perf_counter() - t0
 
 
+def _proc_stat_busy_s() -> float | None:
+    """Core-seconds the whole machine has spent busy since boot (/proc/stat; None off Linux)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def _own_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+@contextlib.contextmanager
+def cpu_meter():
+    """A dict filled on exit with wall, own CPU and other processes' CPU seconds (a noise check)."""
+    out = {}
+    t0, own0, busy0 = time.perf_counter(), _own_cpu_s(), _proc_stat_busy_s()
+    yield out
+    wall, own, busy = time.perf_counter() - t0, _own_cpu_s() - own0, _proc_stat_busy_s()
+    foreign = None if busy is None or busy0 is None else max(busy - busy0 - own, 0.0)
+    out |= {"wall_s": wall, "own_cpu_s": own, "other_cpu_s": foreign,
+            "other_load": None if foreign is None else foreign / wall}
+
+
 def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
     """The setting of `cfg`, and its dataset's build time on a cold (first) and a warm call."""
     jax.clear_caches()  # the first call pays the simulator's compile, as in a fresh process
@@ -198,17 +228,28 @@ def chunk_epoch(i: int, num_epochs: int, total_epochs: int) -> int:
     return (i * num_epochs) % max(total_epochs, 1)
 
 
-def time_chunks(compiled, states: list, windows, calls: int, warmup: int, num_epochs: int, total_epochs: int):
-    """Wall seconds per round of chunk calls, one call per state in `states` (summed), after warm-up."""
-    times = []
+@dataclasses.dataclass
+class Group:
+    """Programs timed together: one compiled chunk called on each of `states` in turn (time summed)."""
+
+    compiled: Any
+    states: list
+    windows: dict
+
+
+def time_rounds(groups: list[Group], calls: int, warmup: int, num_epochs: int, total_epochs: int) -> list[list[float]]:
+    """Per group, the wall seconds of each round after warm-up; the groups alternate within a round,
+    so a change of machine load hits them alike."""
+    times = [[] for _ in groups]
     for i in range(warmup + calls):
         epoch = chunk_epoch(i, num_epochs, total_epochs)
-        total = 0.0
-        for j, state in enumerate(states):
-            states[j], t = call_chunk(compiled, state, windows, epoch)
-            total += t
-        if i >= warmup:
-            times.append(total)
+        for g, group in enumerate(groups):
+            total = 0.0
+            for j, state in enumerate(group.states):
+                group.states[j], t = call_chunk(group.compiled, state, group.windows, epoch)
+                total += t
+            if i >= warmup:
+                times[g].append(total)
     return times
 
 
@@ -228,25 +269,24 @@ def chunk_shape(setting: Setting, plan: Plan) -> tuple[int, int, int]:
     return num_epochs, steps_per_call, calls
 
 
-def measure_vmapped(setting: Setting, host_state: dict, plan: Plan, compiled=None) -> dict:
-    """Compile (unless given `(compiled, compile times)`) and time the vmapped chunk of stacked seeds."""
+def measure_seeds(setting: Setting, host_state: dict, single, plan: Plan, vmapped=None) -> dict:
+    """The vmapped chunk of stacked seeds against those seeds as single-seed programs in a loop.
+
+    `single` is the compiled one-seed chunk; `vmapped` an already compiled `(chunk, compile times)`.
+    """
     num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
+    num_seeds = jax.tree.leaves(host_state)[0].shape[0]
     state, windows, devices = place(setting, host_state)
-    num_seeds = jax.tree.leaves(host_state)[0].shape[0]
-    compiled, compile_times = compiled or compile_chunk(setting.step_cfg, state, windows, num_epochs)
-    times = time_chunks(compiled, [state], windows, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
-    return {"seeds": num_seeds, "devices": devices, **compile_times, **_stats_ms(times, steps_per_call)}
-
-
-def measure_loop(setting: Setting, host_state: dict, compiled_single, plan: Plan) -> dict:
-    """Time each seed of stacked states as its own single-seed program, one after another per chunk
-    (time summed)."""
-    num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
-    num_seeds = jax.tree.leaves(host_state)[0].shape[0]
+    compiled, compile_times = vmapped or compile_chunk(setting.step_cfg, state, windows, num_epochs)
     placed = [place(setting, seed_slice(host_state, slice(s, s + 1))) for s in range(num_seeds)]
-    states, windows = [p[0] for p in placed], placed[0][1]
-    times = time_chunks(compiled_single, states, windows, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
-    return {"seeds": num_seeds, **_stats_ms(times, steps_per_call)}
+    groups = [Group(compiled, [state], windows), Group(single, [p[0] for p in placed], placed[0][1])]
+    with cpu_meter() as cpu:
+        vm, loop = time_rounds(groups, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
+    vm, loop = _stats_ms(vm, steps_per_call), _stats_ms(loop, steps_per_call)
+    return {
+        "seeds": num_seeds, "devices": devices, "vmapped": vm | compile_times, "loop": loop,
+        "ratio": vm["median_ms"] / loop["median_ms"], "per_seed_ms": vm["median_ms"] / num_seeds, "cpu": cpu,
+    }
 
 
 def measure_steps(setting: Setting, plan: Plan) -> dict:
@@ -255,15 +295,8 @@ def measure_steps(setting: Setting, plan: Plan) -> dict:
     host = init_host(setting, max(plan.seeds))
     state, windows, _ = place(setting, seed_slice(host, slice(0, 1)))
     single, single_compile = compile_chunk(setting.step_cfg, state, windows, num_epochs)
-    rows = []
-    for s in plan.seeds:
-        stacked = seed_slice(host, slice(0, s))
-        vm = measure_vmapped(setting, stacked, plan, (single, single_compile) if s == 1 else None)
-        loop = measure_loop(setting, stacked, single, plan)
-        rows.append({
-            "seeds": s, "devices": vm["devices"], "vmapped": vm, "loop": loop,
-            "ratio": vm["median_ms"] / loop["median_ms"], "per_seed_ms": vm["median_ms"] / s,
-        })
+    rows = [measure_seeds(setting, seed_slice(host, slice(0, s)), single, plan,
+                          (single, single_compile) if s == 1 else None) for s in plan.seeds]
     return {
         "epochs_per_call": num_epochs, "steps_per_call": steps_per_call, "steps_per_epoch": setting.step_cfg.num_blocks,
         "single_compile": single_compile, "rows": rows,
@@ -354,11 +387,11 @@ def real_run(setting: Setting, plan: Plan) -> dict:
         with compile_clock() as clock:
             (state, timing), wall = timed(experiment.train, cfg, setting.dataset, tmp)
     evals = evaluate_timed(setting, state["params"], state["diverged"])
-    steps = epochs * timing["steps_per_epoch"]
+    steps = epochs * timing.get("steps_per_epoch", setting.step_cfg.num_blocks)
     other_compile = max(clock["compile_s"] - timing["compile_s"], 0.0)
     out = {
         "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, **loop_counts(cfg.train),
-        "devices": timing["devices"], "wall_s": wall, "compile_s": timing["compile_s"], "train_s": timing["train_s"],
+        "devices": timing.get("devices"), "wall_s": wall, "compile_s": timing["compile_s"], "train_s": timing["train_s"],
         "other_compile_s": other_compile, "xla_compiles": clock["compiles"],
         "rest_s": max(wall - timing["compile_s"] - timing["train_s"] - other_compile, 0.0),
         "checkpoint_save_s": checkpoint_seconds(state),
@@ -375,8 +408,9 @@ def full_run_estimate(run: dict, full_epochs: int) -> dict:
     scale = full_epochs / run["epochs"]
     once = run["compile_s"] + run["other_compile_s"] + run["eval_s"] + run["peers_s"]
     full = once + (run["train_s"] + run["rest_s"]) * scale
+    all_in = full - run["compile_s"] - run["eval_s"] - run["peers_s"]
     return {"full_epochs": full_epochs, "full_run_s": full, "full_run_extrapolated": scale != 1,
-            "full_epoch_s": full / full_epochs}
+            "full_epoch_s": full / full_epochs, "full_all_in_ms_per_step": 1e3 * all_in / (run["steps"] * scale)}
 
 
 # ---------------------------------------------------------------- the grid
@@ -475,7 +509,8 @@ def measure_grid(overrides) -> dict:
         tail = open(os.path.join(tmp, "reproduce.log")).read()[-2000:] if proc.returncode else ""
     parts = ("data_s", "compile_s", "train_s", "eval_s", "peers_s")
     sums = {k: sum(t.get(k, 0.0) for t in timings) for k in parts}
-    return {"wall_s": wall, "returncode": proc.returncode, "runs": len(timings), "sums": sums, "log_tail": tail}
+    return {"wall_s": wall, "returncode": proc.returncode, "runs": len(timings), "sums": sums,
+            "other_s": wall - sum(sums.values()), "log_tail": tail}
 
 
 # ---------------------------------------------------------------- memory (in a subprocess)
@@ -551,19 +586,24 @@ def _real_10(results: dict) -> tuple[dict | None, dict | None]:
 def check_targets(results: dict) -> list[dict]:
     """Each target of the issue with its measured value and whether it is met (None: not measured)."""
     run, row = _real_10(results)
-    ms = run["all_in_ms_per_step"] if run else None
+    ms = run["full_all_in_ms_per_step"] if run else None
     ratio = ms / row["loop"]["median_ms"] if ms is not None and row else None
     compiles = [r["vmapped"]["compile_s"] for name, s in results["steps"].items() for r in s["rows"]
                 if r["seeds"] == results["settings"][name]["seeds"]]
     projected = results.get("grid", {})
-    grid = results.get("grid_measured", {}).get("wall_s") or (projected["total_s"] if projected.get("complete") else None)
+    measured = results.get("grid_measured", {})
+    grid = (measured["wall_s"] if measured.get("returncode") == 0 else None) or (
+        projected["total_s"] if projected.get("complete") else None)
     mem = results.get("memory", {}).get("peak_rss_mb")
+    extrapolated = "extrapolated from a shorter run" if run and run["full_run_extrapolated"] else ""
     values = {
-        "real_loop_ms_per_step": ms, "real_loop_vs_single_loop": ratio,
-        "compile_s": max(compiles) if compiles else None, "grid_s": grid, "memory_mb": mem,
+        "real_loop_ms_per_step": (ms, extrapolated), "real_loop_vs_single_loop": (ratio, extrapolated),
+        "compile_s": (max(compiles) if compiles else None, "the slowest setting"),
+        "grid_s": (grid, "measured" if grid and measured.get("returncode") == 0 else "projected"),
+        "memory_mb": (mem, "whole process, data build included"),
     }
-    return [{"target": k, "limit": TARGETS[k], "value": v, "met": None if v is None else bool(v <= TARGETS[k])}
-            for k, v in values.items()]
+    return [{"target": k, "limit": TARGETS[k], "value": v, "met": None if v is None else bool(v <= TARGETS[k]),
+             "note": note if v is not None else "not measured"} for k, (v, note) in values.items()]
 
 
 def _f(v, digits: int = 2) -> str:
@@ -587,10 +627,11 @@ def steps_table(name: str, steps: dict) -> str:
     head = (f"### {name}: {steps['steps_per_epoch']} step(s)/epoch, {steps['epochs_per_call']} epochs/call, "
             f"single-seed compile {steps['single_compile']['compile_s']:.2f} s")
     rows = [[r["seeds"], r["devices"], r["vmapped"]["median_ms"], r["vmapped"]["min_ms"], r["loop"]["median_ms"],
-             r["ratio"], r["per_seed_ms"], r["vmapped"]["compile_s"], r["vmapped"]["steps"]] for r in steps["rows"]]
+             r["ratio"], r["per_seed_ms"], r["vmapped"]["compile_s"], r["vmapped"]["steps"], r["cpu"]["other_load"]]
+            for r in steps["rows"]]
     return head + "\n\n" + md_table(
         ["S", "devices", "vmapped ms/step (median)", "min", "S x single loop ms/step", "ratio", "ms/seed-step",
-         "compile s", "timed steps"], rows)
+         "compile s", "timed steps", "other processes (cores)"], rows)
 
 
 def real_table(real: dict) -> str:
@@ -598,18 +639,28 @@ def real_table(real: dict) -> str:
     rows = [[n, r["seeds"], r["epochs"], r["steps"], r["wall_s"], r["compile_s"], r["train_s"], r["other_compile_s"],
              r["rest_s"], r["checkpoints"], r["checkpoint_save_s"], r["train_ms_per_step"], r["all_in_ms_per_step"],
              r["loop_ms_per_step"],
-             r["eval_s"], r["peers_s"], r["epoch_s"] * 1e3, r["full_run_s"], r["full_run_extrapolated"]]
+             r["eval_s"], r["peers_s"], r["full_epoch_s"] * 1e3, r["full_all_in_ms_per_step"], r["full_run_s"],
+             r["full_run_extrapolated"]]
             for n, r in real.items()]
     return ("### real training loop (`experiment.train`, then evaluation and peers)\n\n"
             "wall = step compile + train + other compiles (state init, transfers) + rest (checkpoints, metrics, "
-            "logging); all-in ms/step = (wall - step compile) / steps; no-compile ms/step = (train + rest) / steps\n\n" + md_table(
+            "logging); all-in ms/step = (wall - step compile) / steps; no-compile ms/step = (train + rest) / steps; "
+            "a shorter run is extrapolated to the full one (compiles and evaluation once, the rest scaled)\n\n" + md_table(
                 ["setting", "S", "epochs", "steps", "wall s", "step compile s", "train s", "other compiles s", "rest s",
-                 "ckpts", "s/ckpt", "train ms/step", "all-in ms/step", "no-compile ms/step", "eval s", "peers s", "ms/epoch incl. eval",
-                 "full run s", "extrapolated"], rows))
+                 "ckpts", "s/ckpt", "train ms/step", "all-in ms/step", "no-compile ms/step", "eval s", "peers s",
+                 "full run: ms/epoch incl. eval", "all-in ms/step", "wall s", "extrapolated"], rows))
 
 
-def grid_table(grid: dict, measured: dict | None) -> str:
-    """The projected grid per cell, and the measured grid where it ran."""
+def measured_grid_line(measured: dict) -> str:
+    """The measured `experiments.reproduce` run in one line."""
+    return (f"measured `experiments.reproduce`: {measured['wall_s']:.1f} s = {measured['wall_s'] / 60:.2f} min, "
+            f"{measured['runs']} runs, exit {measured['returncode']}; its runs' timing.json sums: "
+            + ", ".join(f"{k} {v:.1f}" for k, v in measured["sums"].items())
+            + f"; the rest (state init compiles, checkpoints, startup, report, figures) {measured['other_s']:.1f} s")
+
+
+def grid_table(grid: dict) -> str:
+    """The projected grid per cell."""
     rows = [[c["cell"], c["class"], c["steps"], c["data_s"], c.get("compile_s"), c.get("train_s"), c.get("overhead_s"),
              c["eval_s"], c["peers_s"], c["total_s"]] for c in grid["cells"]]
     text = "### paper grid, projected\n\n" + md_table(
@@ -618,10 +669,6 @@ def grid_table(grid: dict, measured: dict | None) -> str:
              f" (startup {grid['startup_s']:.1f} s; report/figures not included)")
     if not grid["complete"]:
         text += f"; INCOMPLETE, no step class for {', '.join(grid['unprojected'])}"
-    if measured:
-        text += (f"\nmeasured `experiments.reproduce`: {measured['wall_s']:.1f} s = {measured['wall_s'] / 60:.2f} min,"
-                 f" {measured['runs']} runs, exit {measured['returncode']}; sums "
-                 + ", ".join(f"{k} {v:.1f}" for k, v in measured["sums"].items()))
     return text
 
 
@@ -632,13 +679,18 @@ def format_report(results: dict) -> str:
              f"machine: {m['cpu']}, {m['cores']} cores, backend {m['backend']} x{m['device_count']} "
              f"({m['device_kind']}), jax {m['jax']}, jaxlib {m['jaxlib']}, flax {m['flax']}, optax {m['optax']}; "
              f"XLA_FLAGS={m['xla_flags']!r}; load avg {m['load_avg_start'][0]:.2f} -> {m['load_avg_end'][0]:.2f}"]
+    busy = [f"{n} {c['other_load']:.2f}" for n, c in results["bench"].items() if (c["other_load"] or 0) > 0.1]
+    if busy:
+        parts.append("NOISY MACHINE: other processes kept cores busy (average cores) during " + ", ".join(busy))
     parts += [steps_table(n, s) for n, s in results["steps"].items()]
     if results["real"]:
         parts.append(real_table(results["real"]))
     parts.append("### dataset simulation (`build_dataset`)\n\n" + md_table(
         ["setting", "first call s", "second call s"], [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
     if results.get("grid"):
-        parts.append(grid_table(results["grid"], results.get("grid_measured")))
+        parts.append(grid_table(results["grid"]))
+    if results.get("grid_measured"):
+        parts.append(measured_grid_line(results["grid_measured"]))
     mem = results.get("memory")
     if mem:
         parts.append(f"### memory\n\n{mem['setting']} {mem['seeds']} seeds: " + (
@@ -647,8 +699,10 @@ def format_report(results: dict) -> str:
             f"{_f(mem['peak_rss_program_mb'], 0)} MB; XLA buffers "
             + ", ".join(f"{k.replace('_size_in_bytes', '')} {v:.1f} MB" for k, v in mem["xla_mb"].items())
             if "error" not in mem else f"failed: {mem['error']}"))
-    parts.append("### targets\n\n" + md_table(
-        ["target", "limit", "value", "met"], [[t["target"], t["limit"], t["value"], t["met"]] for t in results["targets"]]))
+    note = f"overrides {results['overrides']} in effect: not the paper settings\n\n" if results["overrides"] else ""
+    parts.append("### targets\n\n" + note + md_table(
+        ["target", "limit", "value", "met", "note"],
+        [[t["target"], t["limit"], t["value"], t["met"], t["note"]] for t in results["targets"]]))
     return "\n\n".join(parts)
 
 
@@ -656,11 +710,16 @@ def format_report(results: dict) -> str:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
+    """The command line; a bad flag exits with a one-line error."""
     parser = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer seeds, steps and epochs: checks the harness")
     parser.add_argument("--settings", default=",".join(SETTINGS), help=f"comma list of {sorted(SETTINGS)}")
     parser.add_argument("--seeds", default=None, help="comma list of vmapped seed counts (default 1,2,5,10,20)")
+    parser.add_argument("--chunk-epochs", type=int, default=None, help="epochs per timed call (default train.log_every)")
+    parser.add_argument("--min-steps", type=int, default=None, help="timed steps per measurement at least (default 200)")
+    parser.add_argument("--min-calls", type=int, default=None, help="timed calls per measurement at least (default 5)")
+    parser.add_argument("--real-epochs", type=int, default=None, help="epochs of the real-loop run (default train.epochs)")
     parser.add_argument("--json", default=None, metavar="PATH", help="also write every number to PATH")
     parser.add_argument("--measure-grid", action="store_true", help="also run and time experiments.reproduce (long)")
     parser.add_argument("--skip", default="", help="comma list of parts to skip: real, grid, memory")
@@ -670,6 +729,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     skip = set(filter(None, args.skip.split(",")))
     if unknown:
         parser.error(f"--settings: unknown {unknown}; allowed: {sorted(SETTINGS)}")
+    if args.seeds and not all(s.strip().isdigit() and int(s) >= 1 for s in args.seeds.split(",")):
+        parser.error(f"--seeds={args.seeds!r}: a comma list of positive integers, e.g. 1,2,5,10,20")
     if skip - {"real", "grid", "memory"}:
         parser.error(f"--skip: unknown {sorted(skip - {'real', 'grid', 'memory'})}; allowed: real, grid, memory")
     return args
@@ -680,24 +741,25 @@ def make_plan(args: argparse.Namespace) -> Plan:
     plan = QUICK if args.quick else Plan()
     if args.seeds:
         plan = dataclasses.replace(plan, seeds=tuple(int(s) for s in args.seeds.split(",")))
-    return plan
+    given = {k: getattr(args, k) for k in ("chunk_epochs", "min_steps", "min_calls", "real_epochs")}
+    return dataclasses.replace(plan, **{k: v for k, v in given.items() if v is not None})
 
 
 @contextlib.contextmanager
 def stage(results: dict, name: str, what: str):
-    """Announce a part on stderr and record its wall seconds under `results["bench_s"][name]`."""
+    """Announce a part on stderr and record its wall and CPU seconds under `results["bench"][name]`."""
     print(f"[benchmark] {name}: {what}", file=sys.stderr, flush=True)
-    t0 = time.perf_counter()
-    yield
-    results["bench_s"][name] = time.perf_counter() - t0
-    print(f"[benchmark] {name}: done in {results['bench_s'][name]:.1f} s", file=sys.stderr, flush=True)
+    with cpu_meter() as cpu:
+        yield
+    results["bench"][name] = cpu
+    print(f"[benchmark] {name}: done in {cpu['wall_s']:.1f} s", file=sys.stderr, flush=True)
 
 
 def run(args: argparse.Namespace) -> dict:
     """Every measurement the command line asks for, as one JSON-able dict."""
     plan, skip = make_plan(args), set(filter(None, args.skip.split(",")))
     results = {"machine": machine_info(), "quick": args.quick, "plan": dataclasses.asdict(plan),
-               "overrides": list(args.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "bench_s": {}}
+               "overrides": list(args.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "bench": {}}
     settings = {}
     for name in args.settings.split(","):
         cfg = compose([*SETTINGS[name], *args.overrides])
@@ -716,7 +778,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.measure_grid:
         with stage(results, "grid_measured", "python -m experiments.reproduce (long)"):
             results["grid_measured"] = measure_grid(args.overrides)
-    if "memory" not in skip and "vdp" in settings:
+    if "memory" not in skip:
         with stage(results, "memory", f"vdp, {plan.memory_seeds} seeds, in a subprocess"):
             results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, args.overrides)
     results["machine"] |= {"load_avg_end": list(os.getloadavg()), "peak_rss_mb": _rss_mb()}
@@ -724,6 +786,7 @@ def run(args: argparse.Namespace) -> dict:
     return results
 
 
+@refuse_bad_input
 def main(argv=None) -> int:
     """Run the benchmark, print the table, and write `--json PATH` if asked."""
     args = parse_args(argv)

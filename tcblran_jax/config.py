@@ -79,6 +79,7 @@ class TrainConfig:
     checkpoint_every: int = 100  # epochs per compiled chunk and per checkpoint
     resume: bool = False
     devices: Optional[int] = None  # None: every local device that divides the seed count
+    batching: Optional[str] = None  # seeds on a device: "vmap" or "map" (one by one); None: train.default_batching
     log_every: int = 50
 
 
@@ -118,6 +119,7 @@ _CHOICES = {
     "model.discretization": ("euler", "expm"),
     "data.eval_ics": ("dataset_tail", "window_tail"),
     "data.split": ("test", "validation"),
+    "train.batching": (None, "vmap", "map"),
 }
 
 

@@ -87,7 +87,7 @@ def config_dict(cfg: config_lib.Config) -> dict:
 def fingerprint(cfg: config_lib.Config) -> str:
     """A hash of everything that changes the numbers (not logging, checkpoint or device layout)."""
     d = config_dict(cfg)
-    for key in ("log_every", "checkpoint_every", "devices"):
+    for key in ("log_every", "checkpoint_every", "devices", "batching"):
         d["train"].pop(key)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -175,13 +175,15 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
 
     steps_per_epoch = step_cfg.num_blocks
     schedule = lambda e: float(step_cfg.lr * step_cfg.lr_decay ** sum(e >= d for d in step_cfg.decay_epochs if d > 0))
-    timing = {"compile_s": 0.0, "train_s": 0.0, "devices": len(mesh.devices), "steps_per_epoch": steps_per_epoch}
+    timing = {"compile_s": 0.0, "train_s": 0.0, "devices": int(mesh.size), "steps_per_epoch": steps_per_epoch}
     epochs = num_epochs(cfg, steps_per_epoch)
+    batching = t_cfg.batching or train_lib.default_batching(step_cfg)
     epoch = start
     while epoch < epochs:
         n = min(t_cfg.log_every, epochs - epoch)
         t0 = time.perf_counter()
-        compiled = train_lib.run_epochs_seeds.lower(state, windows, jnp.int32(epoch), cfg=step_cfg, num_epochs=n).compile()
+        compiled = train_lib.run_epochs_seeds.lower(state, windows, jnp.int32(epoch), cfg=step_cfg, num_epochs=n,
+                                                    mesh=mesh, batching=batching).compile()
         t1 = time.perf_counter()
         state, metrics = compiled(state, windows, jnp.int32(epoch))
         jax.block_until_ready(state)

@@ -114,11 +114,44 @@ def run_epochs(state, windows: dict, first_epoch, *, cfg: StepConfig, num_epochs
     return jax.lax.scan(epoch_body, state, epochs)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_epochs"), donate_argnums=0)
-def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs: int):
-    """`run_epochs` vmapped over the leading seed axis of `state`; metrics `(S, num_epochs)`."""
+MAP_THRESHOLD = 200_000  # decoder rows x width above which XLA:CPU runs seeds faster one by one
+
+
+def default_batching(cfg: StepConfig) -> str:
+    """`vmap` for accelerators and small CPU programs, `map` for large CPU programs.
+
+    On XLA:CPU a vmapped matmul becomes a batched dot; for the VdP setting (64 x 33 decoder rows,
+    width 192) that runs 2.4x slower than issuing the seeds' dots one after another, while for the
+    pendulum setting (32 x 13 rows, width 128) batching is 2x faster (`experiments.benchmark`).
+    """
+    rows = cfg.batch_size * (cfg.weights.k_m + 1)
+    large = rows * cfg.spec.hidden >= MAP_THRESHOLD
+    return "map" if jax.default_backend() == "cpu" and large else "vmap"
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "num_epochs", "mesh", "batching"), donate_argnums=0)
+def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs: int,
+                     mesh: Mesh | None = None, batching: str = "vmap"):
+    """`run_epochs` over the leading seed axis of `state`; metrics `(S, num_epochs)`.
+
+    The seed axis is split across `mesh` (one shard of seeds per device); on each device the
+    local seeds are batched by `vmap`, or run one after another by `lax.map` (`batching="map"`).
+    Both give every seed exactly its single-seed computation.
+    """
     fn = functools.partial(run_epochs, cfg=cfg, num_epochs=num_epochs)
-    return jax.vmap(fn, in_axes=(0, None, None))(state, windows, first_epoch)
+
+    def local(state, windows, first_epoch):
+        if batching == "vmap":
+            return jax.vmap(fn, in_axes=(0, None, None))(state, windows, first_epoch)
+        if batching == "map":
+            return jax.lax.map(lambda st: fn(st, windows, first_epoch), state)
+        raise ValueError(f"batching={batching!r}; allowed: ['vmap', 'map']")
+
+    if mesh is None or mesh.size == 1:
+        return local(state, windows, first_epoch)
+    seeds, shared = PartitionSpec("seeds"), PartitionSpec()
+    return jax.shard_map(local, mesh=mesh, in_specs=(seeds, shared, shared), out_specs=(seeds, seeds))(
+        state, windows, first_epoch)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))

@@ -22,7 +22,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="results", help="output folder (runs/, summary.*, figures/)")
     parser.add_argument("--systems", default=",".join(report.SYSTEMS))
     parser.add_argument("--noises", default=",".join(report.NOISES))
-    parser.add_argument("--models", default=",".join(report.MODELS))
+    parser.add_argument("--models", default=",".join(report.PAPER_MODELS))
     parser.add_argument("--report-only", action="store_true", help="only aggregate finished runs")
     args, overrides = parser.parse_known_args(argv)
     command = "python -m experiments.reproduce " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
@@ -38,8 +38,11 @@ def main(argv=None) -> int:
         if rc != 0:
             print(f"error: the sweep failed with exit status {rc}", file=sys.stderr)
             return rc
-    summary = report.write_report(args.out, wall_s=None if args.report_only else time.perf_counter() - t0,
-                                  command=command)
+    wall_s = time.perf_counter() - t0
+    if args.report_only:  # keep the wall time and command of the run that trained the grid
+        previous = report.previous_summary(args.out)
+        wall_s, command = previous.get("wall_s"), previous.get("command", command)
+    summary = report.write_report(args.out, wall_s=wall_s, command=command)
     print(open(f"{args.out}/summary.md").read())
     print(f"wrote {args.out}/summary.json, {args.out}/summary.md and {len(summary['figures'])} figure files")
     return 0

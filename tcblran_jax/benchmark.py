@@ -2,8 +2,8 @@
 
 `python -m experiments.benchmark [--quick] [--json PATH]` runs `main`. Every number comes from the
 real code paths: settings composed from `conf/` by Hydra, data from `experiment.build_dataset`,
-the compiled `train.run_epochs_seeds` chunk placed exactly as `experiment.train` places it, and
-`experiment.train` itself for the numbers "inside the real training loop".
+the compiled `train.run_epochs_seeds` chunk placed and configured as `experiment.train` does, and
+`experiment.train_and_evaluate` itself for the numbers "inside the real training loop".
 """
 
 from __future__ import annotations
@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import glob
+import inspect
 import json
 import logging
 import math
@@ -52,18 +54,20 @@ TARGETS = {  # the issue's targets on a 2-core CPU, float32
     "grid_s": 480.0,  # the full paper grid, wall
     "memory_mb": 2048.0,  # peak host RSS of the 20-seed VdP program
 }
+PARTS = ("real", "grid", "memory")  # what --skip may leave out
 
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
-    """How much to measure: seed counts, chunk length, how many timed steps and calls."""
+    """How much to measure: seed counts, batchings, chunk length, how many timed steps and calls."""
 
     seeds: tuple[int, ...] = (1, 2, 5, 10, 20)
+    batchings: tuple[str | None, ...] = (None,)  # None: the real loop's choice (train.batching or the default)
     chunk_epochs: int | None = None  # None: the config's train.log_every (the real loop's chunk)
     min_steps: int = 200
     min_calls: int = 5
     warmup_calls: int = 1
-    real_epochs: int | None = None  # None: the config's train.epochs
+    real_epochs: int | None = None  # None: the config's training length
     memory_seeds: int = 20
 
 
@@ -78,10 +82,10 @@ class Setting:
     cfg: config_lib.Config
     dataset: data_lib.Dataset
     step_cfg: train_lib.StepConfig
-    windows: data_lib.Windows
+    windows: data_lib.Windows | None  # None: not for training (a grid cell's evaluation only)
 
 
-# ---------------------------------------------------------------- machine and settings
+# ---------------------------------------------------------------- machine, noise and settings
 
 
 def cpu_model() -> str:
@@ -114,34 +118,6 @@ def machine_info() -> dict:
     }
 
 
-def compose(overrides, conf_dir: str = CONF_DIR) -> config_lib.Config:
-    """A validated `Config` composed from `conf/` with Hydra overrides, as `experiments.run` sees it."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    config_lib.register()
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_dir(config_dir=conf_dir, version_base="1.3"):
-            raw = hydra_compose(config_name="config", overrides=list(overrides))
-    finally:
-        GlobalHydra.instance().clear()
-    return config_lib.validate(config_lib.to_config(raw))
-
-
-def with_train(cfg: config_lib.Config, **changes) -> config_lib.Config:
-    """`cfg` with some `train.*` fields replaced (and validated again)."""
-    return config_lib.validate(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes)))
-
-
-def timed(fn, *args, **kwargs):
-    """`(fn(*args, **kwargs), wall seconds)`."""
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0
-
-
 def _proc_stat_busy_s() -> float | None:
     """Core-seconds the whole machine has spent busy since boot (/proc/stat; None off Linux)."""
     try:
@@ -165,9 +141,45 @@ def cpu_meter():
     t0, own0, busy0 = time.perf_counter(), _own_cpu_s(), _proc_stat_busy_s()
     yield out
     wall, own, busy = time.perf_counter() - t0, _own_cpu_s() - own0, _proc_stat_busy_s()
-    foreign = None if busy is None or busy0 is None else max(busy - busy0 - own, 0.0)
-    out |= {"wall_s": wall, "own_cpu_s": own, "other_cpu_s": foreign,
-            "other_load": None if foreign is None else foreign / wall}
+    other = None if busy is None or busy0 is None else max(busy - busy0 - own, 0.0)
+    out |= {"wall_s": wall, "own_cpu_s": own, "other_cpu_s": other,
+            "other_load": None if other is None else other / wall}
+
+
+def compose(overrides, conf_dir: str = CONF_DIR) -> config_lib.Config:
+    """A validated `Config` composed from `conf/` with Hydra overrides, as `experiments.run` sees it."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    config_lib.register()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=conf_dir, version_base="1.3"):
+            raw = hydra_compose(config_name="config", overrides=list(overrides))
+    finally:
+        GlobalHydra.instance().clear()
+    return config_lib.validate(config_lib.to_config(raw))
+
+
+def with_epochs(cfg: config_lib.Config, epochs: int) -> config_lib.Config:
+    """`cfg` training for `epochs` epochs (a `train.steps` length, where the config has one, dropped)."""
+    changes = {"epochs": epochs} | ({"steps": None} if hasattr(cfg.train, "steps") else {})
+    return config_lib.validate(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes)))
+
+
+def train_epochs(cfg: config_lib.Config, steps_per_epoch: int) -> int:
+    """The epochs `experiment.train` runs for `cfg` (`train.epochs`, or `train.steps` in epochs)."""
+    if hasattr(experiment, "num_epochs"):
+        return experiment.num_epochs(cfg, steps_per_epoch)
+    return cfg.train.epochs
+
+
+def timed(fn, *args, **kwargs):
+    """`(fn(*args, **kwargs), wall seconds)`."""
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0
 
 
 def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
@@ -195,22 +207,46 @@ def seed_slice(host_state: dict, seeds: slice) -> dict:
     return jax.tree.map(lambda x: x[seeds], host_state)
 
 
-def place(setting: Setting, host_state: dict):
-    """`(state, windows, devices)` for stacked host states, sharded exactly as `experiment.train` does."""
+@dataclasses.dataclass
+class Placed:
+    """Stacked states and training windows on a seed mesh, and the chunk's static options there."""
+
+    state: dict
+    windows: dict
+    mesh: Any
+    options: dict  # the keywords of `run_epochs_seeds` besides `cfg` and `num_epochs`
+
+    @property
+    def devices(self) -> int:
+        return int(self.mesh.size)
+
+
+def chunk_options(setting: Setting, mesh, batching: str | None = None) -> dict:
+    """The static options `experiment.train` gives `run_epochs_seeds` (where this version takes them):
+    the seed mesh, and the seed batching (`batching`, else `train.batching`, else the default)."""
+    params = inspect.signature(train_lib.run_epochs_seeds).parameters
+    options = {"mesh": mesh} if "mesh" in params else {}
+    if "batching" in params:
+        default = getattr(train_lib, "default_batching", lambda cfg: "vmap")(setting.step_cfg)
+        options["batching"] = batching or getattr(setting.cfg.train, "batching", None) or default
+    return options
+
+
+def place(setting: Setting, host_state: dict, batching: str | None = None) -> Placed:
+    """Stacked host states and the windows sharded exactly as `experiment.train` shards them."""
     horizon = setting.step_cfg.weights.horizon
-    state = jax.tree.map(jnp.asarray, host_state)
-    count = jax.tree.leaves(state)[0].shape[0]
+    count = jax.tree.leaves(host_state)[0].shape[0]
     mesh = train_lib.seed_mesh(count, setting.cfg.train.devices)
     windows = train_lib.replicate(train_lib.windows_to_device(setting.windows, horizon), mesh)
-    return train_lib.shard_seeds(state, mesh), windows, len(mesh.devices.flat)
+    state = train_lib.shard_seeds(jax.tree.map(jnp.asarray, host_state), mesh)
+    return Placed(state, windows, mesh, chunk_options(setting, mesh, batching))
 
 
-def compile_chunk(step_cfg: train_lib.StepConfig, state, windows, num_epochs: int):
+def compile_chunk(step_cfg: train_lib.StepConfig, placed: Placed, num_epochs: int):
     """The compiled chunk of `num_epochs` epochs, cold, and its lowering and compile wall times."""
     jax.clear_caches()
-    lowered, lower_s = timed(
-        train_lib.run_epochs_seeds.lower, state, windows, jnp.int32(0), cfg=step_cfg, num_epochs=num_epochs
-    )
+    lowered, lower_s = timed(train_lib.run_epochs_seeds.lower, placed.state, placed.windows, jnp.int32(0),
+                             cfg=step_cfg, num_epochs=num_epochs, **placed.options)
     compiled, compile_s = timed(lowered.compile)
     return compiled, {"lower_s": lower_s, "xla_s": compile_s, "compile_s": lower_s + compile_s}
 
@@ -269,34 +305,33 @@ def chunk_shape(setting: Setting, plan: Plan) -> tuple[int, int, int]:
     return num_epochs, steps_per_call, calls
 
 
-def measure_seeds(setting: Setting, host_state: dict, single, plan: Plan, vmapped=None) -> dict:
-    """The vmapped chunk of stacked seeds against those seeds as single-seed programs in a loop.
-
-    `single` is the compiled one-seed chunk; `vmapped` an already compiled `(chunk, compile times)`.
-    """
+def measure_seeds(setting: Setting, host_state: dict, single, plan: Plan, batching: str | None) -> dict:
+    """The chunk of stacked seeds in one program against the same seeds as single-seed programs
+    called one after another (`single`: the compiled one-seed chunk), interleaved."""
     num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
     num_seeds = jax.tree.leaves(host_state)[0].shape[0]
-    state, windows, devices = place(setting, host_state)
-    compiled, compile_times = vmapped or compile_chunk(setting.step_cfg, state, windows, num_epochs)
-    placed = [place(setting, seed_slice(host_state, slice(s, s + 1))) for s in range(num_seeds)]
-    groups = [Group(compiled, [state], windows), Group(single, [p[0] for p in placed], placed[0][1])]
+    placed = place(setting, host_state, batching)
+    compiled, compile_times = compile_chunk(setting.step_cfg, placed, num_epochs)
+    singles = [place(setting, seed_slice(host_state, slice(s, s + 1))) for s in range(num_seeds)]
+    groups = [Group(compiled, [placed.state], placed.windows),
+              Group(single, [p.state for p in singles], singles[0].windows)]
     with cpu_meter() as cpu:
         vm, loop = time_rounds(groups, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
     vm, loop = _stats_ms(vm, steps_per_call), _stats_ms(loop, steps_per_call)
     return {
-        "seeds": num_seeds, "devices": devices, "vmapped": vm | compile_times, "loop": loop,
-        "ratio": vm["median_ms"] / loop["median_ms"], "per_seed_ms": vm["median_ms"] / num_seeds, "cpu": cpu,
+        "seeds": num_seeds, "devices": placed.devices, "batching": placed.options.get("batching", "vmap"),
+        "vmapped": vm | compile_times, "loop": loop, "ratio": vm["median_ms"] / loop["median_ms"],
+        "per_seed_ms": vm["median_ms"] / num_seeds, "cpu": cpu,
     }
 
 
 def measure_steps(setting: Setting, plan: Plan) -> dict:
-    """Vmapped and single-seed-loop step times for every seed count of `plan`, with compile times."""
+    """Stacked-seed and single-seed-loop step times for every seed count and batching of `plan`."""
     num_epochs, steps_per_call, _ = chunk_shape(setting, plan)
     host = init_host(setting, max(plan.seeds))
-    state, windows, _ = place(setting, seed_slice(host, slice(0, 1)))
-    single, single_compile = compile_chunk(setting.step_cfg, state, windows, num_epochs)
-    rows = [measure_seeds(setting, seed_slice(host, slice(0, s)), single, plan,
-                          (single, single_compile) if s == 1 else None) for s in plan.seeds]
+    single, single_compile = compile_chunk(setting.step_cfg, place(setting, seed_slice(host, slice(0, 1))), num_epochs)
+    rows = [measure_seeds(setting, seed_slice(host, slice(0, s)), single, plan, b)
+            for b in plan.batchings for s in plan.seeds]
     return {
         "epochs_per_call": num_epochs, "steps_per_call": steps_per_call, "steps_per_epoch": setting.step_cfg.num_blocks,
         "single_compile": single_compile, "rows": rows,
@@ -315,19 +350,38 @@ COMPILE_EVENTS = (
 
 @contextlib.contextmanager
 def compile_clock():
-    """A dict that sums, while open, the seconds JAX spends tracing, lowering and compiling."""
-    totals = {"compile_s": 0.0, "compiles": 0}
+    """A list that collects, while open, `(when, seconds)` of JAX's tracing, lowering and compiling."""
+    events = []
 
     def listener(event: str, duration: float, **_):
         if event in COMPILE_EVENTS:
-            totals["compile_s"] += duration
-            totals["compiles"] += event == COMPILE_EVENTS[-1]
+            events.append((time.perf_counter(), duration))
 
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
-        yield totals
+        yield events
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+
+
+@contextlib.contextmanager
+def spy(module, name: str):
+    """A list of `(start, end)` of every call of `module.name` while open (wrapped, then restored)."""
+    original, spans = getattr(module, name), []
+
+    @functools.wraps(original)
+    def wrapper(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            spans.append((t0, time.perf_counter()))
+
+    setattr(module, name, wrapper)
+    try:
+        yield spans
+    finally:
+        setattr(module, name, original)
 
 
 @contextlib.contextmanager
@@ -348,13 +402,6 @@ def run_log(path: str):
         handler.close()
 
 
-def evaluate_timed(setting: Setting, params, diverged) -> dict:
-    """Wall seconds of the evaluation and of the classical peers, as `train_and_evaluate` runs them."""
-    _, eval_s = timed(eval_lib.evaluate, setting.step_cfg.spec, params, setting.dataset, diverged)
-    _, peers_s = timed(eval_lib.evaluate_peers, setting.dataset, setting.cfg.peers)
-    return {"eval_s": eval_s, "peers_s": peers_s}
-
-
 def checkpoint_seconds(state, repeats: int = 3) -> float:
     """Median wall seconds of one synchronous checkpoint save of `state` (the real loop's saver)."""
     from tcblran_jax import checkpoint as ckpt_lib
@@ -366,51 +413,64 @@ def checkpoint_seconds(state, repeats: int = 3) -> float:
     return statistics.median(times)
 
 
-def loop_counts(t: config_lib.TrainConfig) -> dict:
-    """How many chunks (compiled calls) and checkpoints `experiment.train` makes from epoch 0."""
-    ends = [min(e + t.log_every, t.epochs) for e in range(0, t.epochs, t.log_every)]
-    return {"chunks": len(ends), "checkpoints": sum(e % t.checkpoint_every == 0 or e == t.epochs for e in ends)}
+def loop_counts(t: config_lib.TrainConfig, epochs: int) -> dict:
+    """How many chunks (compiled calls) and checkpoints `experiment.train` makes over `epochs` from 0."""
+    ends = [min(e + t.log_every, epochs) for e in range(0, epochs, t.log_every)]
+    return {"chunks": len(ends), "checkpoints": sum(e % t.checkpoint_every == 0 or e == epochs for e in ends)}
+
+
+def read_text(path: str) -> str:
+    """The text of a file."""
+    with open(path) as f:
+        return f.read()
 
 
 def real_run(setting: Setting, plan: Plan) -> dict:
-    """`experiment.train` (checkpoints, metrics, logging) then evaluation and peers, timed.
+    """`experiment.train_and_evaluate` of the setting, cold, with its `experiment.train` call timed.
 
-    This is `experiment.train_and_evaluate` less the data build (timed apart) and the result files.
-    Its wall splits into the train-step compile and the train time (the loop's own timing dict),
-    other JAX compiles (state init, transfers: from JAX's compile events), and the rest
-    (checkpoints, metrics files, logging, host transfers).
+    The train call's wall splits into the train-step compile and the train time (its own timing
+    dict), other JAX compiles inside it (state init, transfers: JAX's compile events), and the
+    rest (checkpoints, metrics files, logging); outside it come the data build, evaluation,
+    peers and the result files and figures.
     """
-    epochs = plan.real_epochs or setting.cfg.train.epochs
-    cfg = with_train(setting.cfg, epochs=epochs)
+    cfg = with_epochs(setting.cfg, plan.real_epochs) if plan.real_epochs else setting.cfg
     jax.clear_caches()  # compile cold, as in a fresh process
     with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp, run_log(os.path.join(tmp, "run.log")):
-        with compile_clock() as clock:
-            (state, timing), wall = timed(experiment.train, cfg, setting.dataset, tmp)
-    evals = evaluate_timed(setting, state["params"], state["diverged"])
-    steps = epochs * timing.get("steps_per_epoch", setting.step_cfg.num_blocks)
-    other_compile = max(clock["compile_s"] - timing["compile_s"], 0.0)
+        with compile_clock() as events, spy(experiment, "train") as spans:
+            _, total = timed(experiment.train_and_evaluate, cfg, tmp)
+        timing = json.loads(read_text(os.path.join(tmp, experiment.TIMING)))
+    if len(spans) != 1:
+        raise RuntimeError(f"experiment.train_and_evaluate called experiment.train {len(spans)} times, expected once")
+    (t0, t1), = spans
+    spe = timing.get("steps_per_epoch", setting.step_cfg.num_blocks)
+    epochs = train_epochs(cfg, spe)
+    steps, train_wall = epochs * spe, t1 - t0
+    other_compile = max(sum(d for when, d in events if t0 <= when <= t1) - timing["compile_s"], 0.0)
+    outside = sum(timing.get(k, 0.0) for k in ("data_s", "eval_s", "peers_s"))
     out = {
-        "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, **loop_counts(cfg.train),
-        "devices": timing.get("devices"), "wall_s": wall, "compile_s": timing["compile_s"], "train_s": timing["train_s"],
-        "other_compile_s": other_compile, "xla_compiles": clock["compiles"],
-        "rest_s": max(wall - timing["compile_s"] - timing["train_s"] - other_compile, 0.0),
-        "checkpoint_save_s": checkpoint_seconds(state),
+        "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, **loop_counts(cfg.train, epochs),
+        "devices": timing.get("devices"), "total_s": total, "wall_s": train_wall,
+        "compile_s": timing["compile_s"], "train_s": timing["train_s"], "other_compile_s": other_compile,
+        "rest_s": max(train_wall - timing["compile_s"] - timing["train_s"] - other_compile, 0.0),
+        "checkpoint_save_s": checkpoint_seconds(init_host(setting, cfg.train.seeds)),
         "train_ms_per_step": 1e3 * timing["train_s"] / steps,
-        "all_in_ms_per_step": 1e3 * (wall - timing["compile_s"]) / steps,
-        "loop_ms_per_step": 1e3 * (wall - timing["compile_s"] - other_compile) / steps, **evals,
-        "epoch_s": (wall + evals["eval_s"] + evals["peers_s"]) / epochs,
+        "all_in_ms_per_step": 1e3 * (train_wall - timing["compile_s"]) / steps,
+        "loop_ms_per_step": 1e3 * (train_wall - timing["compile_s"] - other_compile) / steps,
+        "data_s": timing.get("data_s", 0.0), "eval_s": timing.get("eval_s", 0.0), "peers_s": timing.get("peers_s", 0.0),
+        "results_s": max(total - train_wall - outside, 0.0),
     }
-    return out | full_run_estimate(out, setting.cfg.train.epochs)
+    return out | full_run_estimate(out, train_epochs(setting.cfg, spe))
 
 
 def full_run_estimate(run: dict, full_epochs: int) -> dict:
-    """A run of `full_epochs` from a measured one: compiles and evaluation once, steps and the rest scaled."""
+    """The full-length run from a measured one: compiles, data and evaluation once, steps and the rest scaled."""
     scale = full_epochs / run["epochs"]
-    once = run["compile_s"] + run["other_compile_s"] + run["eval_s"] + run["peers_s"]
+    once = sum(run[k] for k in ("compile_s", "other_compile_s", "data_s", "eval_s", "peers_s", "results_s"))
     full = once + (run["train_s"] + run["rest_s"]) * scale
-    all_in = full - run["compile_s"] - run["eval_s"] - run["peers_s"]
+    all_in = run["other_compile_s"] + (run["train_s"] + run["rest_s"]) * scale
     return {"full_epochs": full_epochs, "full_run_s": full, "full_run_extrapolated": scale != 1,
-            "full_epoch_s": full / full_epochs, "full_all_in_ms_per_step": 1e3 * all_in / (run["steps"] * scale)}
+            "full_epoch_s": (full - run["data_s"]) / full_epochs,
+            "full_all_in_ms_per_step": 1e3 * all_in / (run["steps"] * scale)}
 
 
 # ---------------------------------------------------------------- the grid
@@ -424,7 +484,7 @@ def shape_key(step_cfg: train_lib.StepConfig) -> str:
 
 
 def step_classes(settings: dict, steps: dict, runs: dict) -> dict:
-    """`{shape key: per-step, compile and per-chunk overhead seconds}` of the measured settings.
+    """`{shape key: per-step, compile, per-chunk and per-run seconds}` of the measured settings.
 
     From the real run where there is one, else from the chunk at the grid's seed count.
     """
@@ -433,15 +493,25 @@ def step_classes(settings: dict, steps: dict, runs: dict) -> dict:
         run = runs.get(name)
         if run is not None:
             entry = {"step_s": run["train_s"] / run["steps"], "compile_s": run["compile_s"] + run["other_compile_s"],
-                     "overhead_per_chunk_s": run["rest_s"] / run["chunks"], "source": f"real run of {name}"}
+                     "per_chunk_s": run["rest_s"] / run["chunks"], "results_s": run["results_s"],
+                     "source": f"real run of {name}"}
         else:
             row = next((r for r in steps.get(name, {}).get("rows", []) if r["seeds"] == setting.cfg.train.seeds), None)
             if row is None:
                 continue
             entry = {"step_s": row["vmapped"]["median_ms"] / 1e3, "compile_s": row["vmapped"]["compile_s"],
-                     "overhead_per_chunk_s": 0.0, "source": f"chunk of {name} (no loop overhead)"}
+                     "per_chunk_s": 0.0, "results_s": 0.0, "source": f"chunk of {name} (no loop overhead)"}
         classes[shape_key(setting.step_cfg)] = entry | {"setting": name}
     return classes
+
+
+def evaluate_timed(setting: Setting, params, diverged) -> dict:
+    """Wall seconds of the evaluation and of the classical peers, called as `train_and_evaluate` calls them."""
+    model = setting.cfg.model
+    kwargs = {"reencode_every": model.reencode_every} if hasattr(model, "reencode_every") else {}
+    _, eval_s = timed(eval_lib.evaluate, setting.step_cfg.spec, params, setting.dataset, diverged, **kwargs)
+    _, peers_s = timed(eval_lib.evaluate_peers, setting.dataset, setting.cfg.peers)
+    return {"eval_s": eval_s, "peers_s": peers_s}
 
 
 def grid_cell(system: str, noise: str, model: str, overrides) -> dict:
@@ -457,23 +527,23 @@ def grid_cell(system: str, noise: str, model: str, overrides) -> dict:
     params = model_lib.init_params(step_cfg.spec, jax.random.key(cfg.train.seed))  # eager: no per-cell compile
     stacked = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], cfg.train.seeds, axis=0), params)
     evals = evaluate_timed(setting, stacked, np.zeros(cfg.train.seeds, bool))
+    epochs = train_epochs(cfg, step_cfg.num_blocks)
     return {
-        "cell": setting.name, "key": shape_key(step_cfg), "seeds": cfg.train.seeds, "epochs": cfg.train.epochs,
-        "steps": cfg.train.epochs * step_cfg.num_blocks, "chunks": loop_counts(cfg.train)["chunks"],
+        "cell": setting.name, "key": shape_key(step_cfg), "seeds": cfg.train.seeds, "epochs": epochs,
+        "steps": epochs * step_cfg.num_blocks, "chunks": loop_counts(cfg.train, epochs)["chunks"],
         "data_s": data_s, **evals,
     }
 
 
 def project_cell(cell: dict, classes: dict) -> dict:
-    """A cell's projected wall: data + compiles + steps x step time + loop overhead + eval + peers."""
+    """A cell's projected wall: data + compiles + steps x step time + loop rest + eval + peers + results."""
     c = classes.get(cell["key"])
     if c is None:
         return cell | {"class": None, "total_s": None}
-    train_s = cell["steps"] * c["step_s"]
-    overhead_s = cell["chunks"] * c["overhead_per_chunk_s"]
-    total = cell["data_s"] + c["compile_s"] + train_s + overhead_s + cell["eval_s"] + cell["peers_s"]
-    return cell | {"class": c["setting"], "compile_s": c["compile_s"], "train_s": train_s,
-                   "overhead_s": overhead_s, "total_s": total}
+    parts = {"compile_s": c["compile_s"], "train_s": cell["steps"] * c["step_s"],
+             "loop_rest_s": cell["chunks"] * c["per_chunk_s"], "results_s": c["results_s"]}
+    total = sum(parts.values()) + cell["data_s"] + cell["eval_s"] + cell["peers_s"]
+    return cell | parts | {"class": c["setting"], "total_s": total}
 
 
 def startup_seconds() -> float:
@@ -490,13 +560,8 @@ def project_grid(classes: dict, overrides) -> dict:
     startup = startup_seconds()
     missing = [c["cell"] for c in cells if c["total_s"] is None]
     total = startup + sum(c["total_s"] for c in cells if c["total_s"] is not None)
-    return {"cells": cells, "startup_s": startup, "total_s": total, "complete": not missing, "unprojected": missing,
-            "models": sum(c["seeds"] for c in cells)}
-
-
-def read_json(path: str):
-    with open(path) as f:
-        return json.load(f)
+    return {"cells": cells, "classes": classes, "startup_s": startup, "total_s": total, "complete": not missing,
+            "unprojected": missing, "models": sum(c["seeds"] for c in cells)}
 
 
 def measure_grid(overrides) -> dict:
@@ -505,10 +570,10 @@ def measure_grid(overrides) -> dict:
         command = [sys.executable, "-m", "experiments.reproduce", "--out", tmp, *overrides]
         with open(os.path.join(tmp, "reproduce.log"), "w") as log:
             proc, wall = timed(subprocess.run, command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-        timings = [read_json(p) for p in sorted(glob.glob(os.path.join(tmp, "runs", "*", experiment.TIMING)))]
-        tail = open(os.path.join(tmp, "reproduce.log")).read()[-2000:] if proc.returncode else ""
-    parts = ("data_s", "compile_s", "train_s", "eval_s", "peers_s")
-    sums = {k: sum(t.get(k, 0.0) for t in timings) for k in parts}
+        paths = sorted(glob.glob(os.path.join(tmp, "runs", "*", experiment.TIMING)))
+        timings = [json.loads(read_text(p)) for p in paths]
+        tail = read_text(os.path.join(tmp, "reproduce.log"))[-2000:] if proc.returncode else ""
+    sums = {k: sum(t.get(k, 0.0) for t in timings) for k in ("data_s", "compile_s", "train_s", "eval_s", "peers_s")}
     return {"wall_s": wall, "returncode": proc.returncode, "runs": len(timings), "sums": sums,
             "other_s": wall - sum(sums.values()), "log_tail": tail}
 
@@ -547,18 +612,19 @@ def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -
     after_data, data_peak = _status_mb("VmRSS"), _rss_mb()
     reset = reset_peak_rss()
     num_epochs = num_epochs or setting.cfg.train.log_every
-    state, windows, devices = place(setting, init_host(setting, num_seeds))
-    compiled, compile_times = compile_chunk(setting.step_cfg, state, windows, num_epochs)
+    placed = place(setting, init_host(setting, num_seeds))
+    compiled, compile_times = compile_chunk(setting.step_cfg, placed, num_epochs)
+    state = placed.state
     for i in range(2):
-        state, _ = call_chunk(compiled, state, windows, i * num_epochs)
+        state, _ = call_chunk(compiled, state, placed.windows, i * num_epochs)
     analysis = compiled.memory_analysis()
     sizes = {k: getattr(analysis, k) / 2**20 for k in ("argument_size_in_bytes", "output_size_in_bytes",
                                                         "temp_size_in_bytes", "generated_code_size_in_bytes")
              if analysis is not None and hasattr(analysis, k)}
-    return {"setting": name, "seeds": num_seeds, "devices": devices, "epochs_per_call": num_epochs,
-            "rss_after_data_mb": after_data, "peak_rss_data_mb": data_peak,
-            "peak_rss_program_mb": _status_mb("VmHWM") if reset else None, "peak_rss_mb": _rss_mb(),
-            "xla_mb": sizes, **compile_times}
+    return {"setting": name, "seeds": num_seeds, "devices": placed.devices, "epochs_per_call": num_epochs,
+            "batching": placed.options.get("batching", "vmap"), "rss_after_data_mb": after_data,
+            "peak_rss_data_mb": data_peak, "peak_rss_program_mb": _status_mb("VmHWM") if reset else None,
+            "peak_rss_mb": _rss_mb(), "xla_mb": sizes, **compile_times}
 
 
 def memory_subprocess(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
@@ -575,31 +641,29 @@ def memory_subprocess(name: str, num_seeds: int, num_epochs: int | None, overrid
 # ---------------------------------------------------------------- targets and the table
 
 
-def _real_10(results: dict) -> tuple[dict | None, dict | None]:
-    """The pendulum real run and its seed count's single-seed loop row, where measured."""
-    run = results["real"].get("pendulum")
-    rows = results["steps"].get("pendulum", {}).get("rows", [])
-    row = next((r for r in rows if run and r["seeds"] == run["seeds"]), None)
-    return run, row
+def default_rows(results: dict, name: str) -> list[dict]:
+    """A setting's step-time rows under the real loop's batching (the first of the plan)."""
+    rows = results["steps"].get(name, {}).get("rows", [])
+    return [r for r in rows if r["batching"] == rows[0]["batching"]] if rows else []
 
 
 def check_targets(results: dict) -> list[dict]:
     """Each target of the issue with its measured value and whether it is met (None: not measured)."""
-    run, row = _real_10(results)
+    run = results["real"].get("pendulum")
+    row = next((r for r in default_rows(results, "pendulum") if run and r["seeds"] == run["seeds"]), None)
     ms = run["full_all_in_ms_per_step"] if run else None
     ratio = ms / row["loop"]["median_ms"] if ms is not None and row else None
-    compiles = [r["vmapped"]["compile_s"] for name, s in results["steps"].items() for r in s["rows"]
+    compiles = [r["vmapped"]["compile_s"] for name in results["steps"] for r in default_rows(results, name)
                 if r["seeds"] == results["settings"][name]["seeds"]]
-    projected = results.get("grid", {})
-    measured = results.get("grid_measured", {})
-    grid = (measured["wall_s"] if measured.get("returncode") == 0 else None) or (
-        projected["total_s"] if projected.get("complete") else None)
+    projected, measured = results.get("grid", {}), results.get("grid_measured", {})
+    grid_measured = measured.get("wall_s") if measured.get("returncode") == 0 else None
+    grid = grid_measured or (projected["total_s"] if projected.get("complete") else None)
     mem = results.get("memory", {}).get("peak_rss_mb")
-    extrapolated = "extrapolated from a shorter run" if run and run["full_run_extrapolated"] else ""
+    extrapolated = "extrapolated from a shorter run" if run and run["full_run_extrapolated"] else "measured"
     values = {
         "real_loop_ms_per_step": (ms, extrapolated), "real_loop_vs_single_loop": (ratio, extrapolated),
         "compile_s": (max(compiles) if compiles else None, "the slowest setting"),
-        "grid_s": (grid, "measured" if grid and measured.get("returncode") == 0 else "projected"),
+        "grid_s": (grid, "measured" if grid_measured else "projected"),
         "memory_mb": (mem, "whole process, data build included"),
     }
     return [{"target": k, "limit": TARGETS[k], "value": v, "met": None if v is None else bool(v <= TARGETS[k]),
@@ -617,38 +681,38 @@ def _f(v, digits: int = 2) -> str:
 
 
 def md_table(header: list[str], rows: list[list]) -> str:
-    """A markdown table of already formatted cells."""
+    """A markdown table; numbers formatted with two decimals, None as '-'."""
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     return "\n".join(lines + ["| " + " | ".join(_f(c) for c in r) + " |" for r in rows])
 
 
 def steps_table(name: str, steps: dict) -> str:
-    """Step times of one setting: vmapped vs single-seed loop per seed count."""
+    """Step times of one setting: S seeds in one program vs a loop of S single-seed programs."""
     head = (f"### {name}: {steps['steps_per_epoch']} step(s)/epoch, {steps['epochs_per_call']} epochs/call, "
             f"single-seed compile {steps['single_compile']['compile_s']:.2f} s")
-    rows = [[r["seeds"], r["devices"], r["vmapped"]["median_ms"], r["vmapped"]["min_ms"], r["loop"]["median_ms"],
-             r["ratio"], r["per_seed_ms"], r["vmapped"]["compile_s"], r["vmapped"]["steps"], r["cpu"]["other_load"]]
-            for r in steps["rows"]]
+    rows = [[r["seeds"], r["batching"], r["devices"], r["vmapped"]["median_ms"], r["vmapped"]["min_ms"],
+             r["loop"]["median_ms"], r["ratio"], r["per_seed_ms"], r["vmapped"]["compile_s"], r["vmapped"]["steps"],
+             r["cpu"]["other_load"]] for r in steps["rows"]]
     return head + "\n\n" + md_table(
-        ["S", "devices", "vmapped ms/step (median)", "min", "S x single loop ms/step", "ratio", "ms/seed-step",
-         "compile s", "timed steps", "other processes (cores)"], rows)
+        ["S", "batching", "devices", "S seeds ms/step (median)", "min", "S x single loop ms/step", "ratio",
+         "ms/seed-step", "compile s", "timed steps", "other processes (cores)"], rows)
 
 
 def real_table(real: dict) -> str:
     """The real training loop per setting."""
     rows = [[n, r["seeds"], r["epochs"], r["steps"], r["wall_s"], r["compile_s"], r["train_s"], r["other_compile_s"],
              r["rest_s"], r["checkpoints"], r["checkpoint_save_s"], r["train_ms_per_step"], r["all_in_ms_per_step"],
-             r["loop_ms_per_step"],
-             r["eval_s"], r["peers_s"], r["full_epoch_s"] * 1e3, r["full_all_in_ms_per_step"], r["full_run_s"],
-             r["full_run_extrapolated"]]
-            for n, r in real.items()]
-    return ("### real training loop (`experiment.train`, then evaluation and peers)\n\n"
-            "wall = step compile + train + other compiles (state init, transfers) + rest (checkpoints, metrics, "
-            "logging); all-in ms/step = (wall - step compile) / steps; no-compile ms/step = (train + rest) / steps; "
-            "a shorter run is extrapolated to the full one (compiles and evaluation once, the rest scaled)\n\n" + md_table(
-                ["setting", "S", "epochs", "steps", "wall s", "step compile s", "train s", "other compiles s", "rest s",
-                 "ckpts", "s/ckpt", "train ms/step", "all-in ms/step", "no-compile ms/step", "eval s", "peers s",
-                 "full run: ms/epoch incl. eval", "all-in ms/step", "wall s", "extrapolated"], rows))
+             r["loop_ms_per_step"], r["data_s"], r["eval_s"], r["peers_s"], r["results_s"], r["full_epoch_s"] * 1e3,
+             r["full_all_in_ms_per_step"], r["full_run_s"], r["full_run_extrapolated"]] for n, r in real.items()]
+    return ("### real training loop (`experiment.train_and_evaluate`, its `experiment.train` call timed)\n\n"
+            "train wall = step compile + train + other compiles (state init, transfers) + rest (checkpoints, "
+            "metrics, logging); all-in ms/step = (train wall - step compile) / steps; no-compile ms/step = "
+            "(train + rest) / steps; results = result files and figures; a shorter run is extrapolated to the "
+            "full one (compiles, data, evaluation and results once, the rest scaled)\n\n" + md_table(
+                ["setting", "S", "epochs", "steps", "train wall s", "step compile s", "train s", "other compiles s",
+                 "rest s", "ckpts", "s/ckpt", "train ms/step", "all-in ms/step", "no-compile ms/step", "data s",
+                 "eval s", "peers s", "results s", "full run: ms/epoch incl. eval", "all-in ms/step", "wall s",
+                 "extrapolated"], rows))
 
 
 def measured_grid_line(measured: dict) -> str:
@@ -656,20 +720,32 @@ def measured_grid_line(measured: dict) -> str:
     return (f"measured `experiments.reproduce`: {measured['wall_s']:.1f} s = {measured['wall_s'] / 60:.2f} min, "
             f"{measured['runs']} runs, exit {measured['returncode']}; its runs' timing.json sums: "
             + ", ".join(f"{k} {v:.1f}" for k, v in measured["sums"].items())
-            + f"; the rest (state init compiles, checkpoints, startup, report, figures) {measured['other_s']:.1f} s")
+            + f"; the rest (state init compiles, checkpoints, startup, figures, report) {measured['other_s']:.1f} s")
 
 
 def grid_table(grid: dict) -> str:
     """The projected grid per cell."""
-    rows = [[c["cell"], c["class"], c["steps"], c["data_s"], c.get("compile_s"), c.get("train_s"), c.get("overhead_s"),
-             c["eval_s"], c["peers_s"], c["total_s"]] for c in grid["cells"]]
+    rows = [[c["cell"], c["class"], c["steps"], c["data_s"], c.get("compile_s"), c.get("train_s"),
+             c.get("loop_rest_s"), c["eval_s"], c["peers_s"], c.get("results_s"), c["total_s"]] for c in grid["cells"]]
     text = "### paper grid, projected\n\n" + md_table(
-        ["cell", "step class", "steps", "data s", "compiles s", "train s", "loop rest s", "eval s", "peers s", "total s"], rows)
+        ["cell", "step class", "steps", "data s", "compiles s", "train s", "loop rest s", "eval s", "peers s",
+         "results s", "total s"], rows)
     text += (f"\n\nprojected: {grid['total_s']:.1f} s = {grid['total_s'] / 60:.2f} min for {grid['models']} models"
-             f" (startup {grid['startup_s']:.1f} s; report/figures not included)")
+             f" (startup {grid['startup_s']:.1f} s; the final report and its figures not included)")
     if not grid["complete"]:
         text += f"; INCOMPLETE, no step class for {', '.join(grid['unprojected'])}"
     return text
+
+
+def memory_line(mem: dict) -> str:
+    """The memory probe in one line."""
+    if "error" in mem:
+        return f"### memory\n\n{mem['setting']} {mem['seeds']} seeds: failed: {mem['error']}"
+    return (f"### memory\n\n{mem['setting']} {mem['seeds']} seeds ({mem['batching']}, {mem['devices']} devices): "
+            f"peak RSS of the process {mem['peak_rss_mb']:.0f} MB (data build {mem['peak_rss_data_mb']:.0f} MB); "
+            f"from after the data ({mem['rss_after_data_mb']:.0f} MB), compiling and running the program: "
+            f"{_f(mem['peak_rss_program_mb'], 0)} MB; XLA buffers "
+            + ", ".join(f"{k.replace('_size_in_bytes', '')} {v:.1f} MB" for k, v in mem["xla_mb"].items()))
 
 
 def format_report(results: dict) -> str:
@@ -686,19 +762,14 @@ def format_report(results: dict) -> str:
     if results["real"]:
         parts.append(real_table(results["real"]))
     parts.append("### dataset simulation (`build_dataset`)\n\n" + md_table(
-        ["setting", "first call s", "second call s"], [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
+        ["setting", "first call s", "second call s"],
+        [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
     if results.get("grid"):
         parts.append(grid_table(results["grid"]))
     if results.get("grid_measured"):
         parts.append(measured_grid_line(results["grid_measured"]))
-    mem = results.get("memory")
-    if mem:
-        parts.append(f"### memory\n\n{mem['setting']} {mem['seeds']} seeds: " + (
-            f"peak RSS of the process {mem['peak_rss_mb']:.0f} MB (data build {mem['peak_rss_data_mb']:.0f} MB); "
-            f"from after the data ({mem['rss_after_data_mb']:.0f} MB), compiling and running the program: "
-            f"{_f(mem['peak_rss_program_mb'], 0)} MB; XLA buffers "
-            + ", ".join(f"{k.replace('_size_in_bytes', '')} {v:.1f} MB" for k, v in mem["xla_mb"].items())
-            if "error" not in mem else f"failed: {mem['error']}"))
+    if results.get("memory"):
+        parts.append(memory_line(results["memory"]))
     note = f"overrides {results['overrides']} in effect: not the paper settings\n\n" if results["overrides"] else ""
     parts.append("### targets\n\n" + note + md_table(
         ["target", "limit", "value", "met", "note"],
@@ -709,39 +780,51 @@ def format_report(results: dict) -> str:
 # ---------------------------------------------------------------- entry point
 
 
+def _comma(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     """The command line; a bad flag exits with a one-line error."""
     parser = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="fewer seeds, steps and epochs: checks the harness")
-    parser.add_argument("--settings", default=",".join(SETTINGS), help=f"comma list of {sorted(SETTINGS)}")
-    parser.add_argument("--seeds", default=None, help="comma list of vmapped seed counts (default 1,2,5,10,20)")
-    parser.add_argument("--chunk-epochs", type=int, default=None, help="epochs per timed call (default train.log_every)")
-    parser.add_argument("--min-steps", type=int, default=None, help="timed steps per measurement at least (default 200)")
-    parser.add_argument("--min-calls", type=int, default=None, help="timed calls per measurement at least (default 5)")
-    parser.add_argument("--real-epochs", type=int, default=None, help="epochs of the real-loop run (default train.epochs)")
-    parser.add_argument("--json", default=None, metavar="PATH", help="also write every number to PATH")
-    parser.add_argument("--measure-grid", action="store_true", help="also run and time experiments.reproduce (long)")
-    parser.add_argument("--skip", default="", help="comma list of parts to skip: real, grid, memory")
-    parser.add_argument("overrides", nargs="*", help="Hydra overrides applied to every setting, e.g. train.seeds=4")
+    add = parser.add_argument
+    add("--quick", action="store_true", help="fewer seeds, steps and epochs: checks the harness")
+    add("--settings", default=",".join(SETTINGS), help=f"comma list of {sorted(SETTINGS)}")
+    add("--seeds", default=None, help="comma list of seed counts (default 1,2,5,10,20)")
+    add("--batching", default=None, help="comma list of vmap, map (default: the real loop's choice)")
+    add("--chunk-epochs", type=int, default=None, help="epochs per timed call (default train.log_every)")
+    add("--min-steps", type=int, default=None, help="timed steps per measurement at least (default 200)")
+    add("--min-calls", type=int, default=None, help="timed calls per measurement at least (default 5)")
+    add("--real-epochs", type=int, default=None, help="epochs of the real-loop run (default: the config's)")
+    add("--json", default=None, metavar="PATH", help="also write every number to PATH")
+    add("--measure-grid", action="store_true", help="also run and time experiments.reproduce (long)")
+    add("--skip", default="", help=f"comma list of parts to skip: {', '.join(PARTS)}")
+    add("overrides", nargs="*", help="Hydra overrides applied to every setting, e.g. train.seeds=4")
     args = parser.parse_args(argv)
-    unknown = sorted(set(args.settings.split(",")) - set(SETTINGS))
-    skip = set(filter(None, args.skip.split(",")))
-    if unknown:
-        parser.error(f"--settings: unknown {unknown}; allowed: {sorted(SETTINGS)}")
-    if args.seeds and not all(s.strip().isdigit() and int(s) >= 1 for s in args.seeds.split(",")):
+    if sorted(set(_comma(args.settings)) - set(SETTINGS)) or not _comma(args.settings):
+        parser.error(f"--settings={args.settings!r}; allowed: a comma list of {sorted(SETTINGS)}")
+    seeds = _comma(args.seeds) if args.seeds is not None else ["1"]
+    if not (seeds and all(s.isdigit() and int(s) >= 1 for s in seeds)):
         parser.error(f"--seeds={args.seeds!r}: a comma list of positive integers, e.g. 1,2,5,10,20")
-    if skip - {"real", "grid", "memory"}:
-        parser.error(f"--skip: unknown {sorted(skip - {'real', 'grid', 'memory'})}; allowed: real, grid, memory")
+    if args.batching is not None and not (_comma(args.batching) and set(_comma(args.batching)) <= {"vmap", "map"}):
+        parser.error(f"--batching={args.batching!r}: a comma list of vmap, map")
+    if set(_comma(args.skip)) - set(PARTS):
+        parser.error(f"--skip={args.skip!r}; allowed: a comma list of {', '.join(PARTS)}")
+    for flag in ("chunk_epochs", "min_steps", "min_calls", "real_epochs"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
+            parser.error(f"--{flag.replace('_', '-')}={getattr(args, flag)} must be >= 1")
     return args
 
 
 def make_plan(args: argparse.Namespace) -> Plan:
     """The measurement plan of the command line."""
     plan = QUICK if args.quick else Plan()
-    if args.seeds:
-        plan = dataclasses.replace(plan, seeds=tuple(int(s) for s in args.seeds.split(",")))
-    given = {k: getattr(args, k) for k in ("chunk_epochs", "min_steps", "min_calls", "real_epochs")}
+    given = {
+        "seeds": tuple(int(s) for s in _comma(args.seeds)) if args.seeds else None,
+        "batchings": tuple(_comma(args.batching)) if args.batching else None,
+        **{k: getattr(args, k) for k in ("chunk_epochs", "min_steps", "min_calls", "real_epochs")},
+    }
     return dataclasses.replace(plan, **{k: v for k, v in given.items() if v is not None})
 
 
@@ -757,20 +840,21 @@ def stage(results: dict, name: str, what: str):
 
 def run(args: argparse.Namespace) -> dict:
     """Every measurement the command line asks for, as one JSON-able dict."""
-    plan, skip = make_plan(args), set(filter(None, args.skip.split(",")))
+    plan, skip = make_plan(args), set(_comma(args.skip))
     results = {"machine": machine_info(), "quick": args.quick, "plan": dataclasses.asdict(plan),
                "overrides": list(args.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "bench": {}}
     settings = {}
-    for name in args.settings.split(","):
+    for name in _comma(args.settings):
         cfg = compose([*SETTINGS[name], *args.overrides])
         with stage(results, f"{name}/data", "dataset simulation"):
             settings[name], results["data"][name] = prepare(name, cfg)
         results["settings"][name] = {"overrides": list(SETTINGS[name]), "seeds": cfg.train.seeds,
-                                     "epochs": cfg.train.epochs, "shape": shape_key(settings[name].step_cfg)}
-        with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, vmapped and looped"):
+                                     "epochs": train_epochs(cfg, settings[name].step_cfg.num_blocks),
+                                     "shape": shape_key(settings[name].step_cfg)}
+        with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, one program vs a loop"):
             results["steps"][name] = measure_steps(settings[name], plan)
         if "real" not in skip:
-            with stage(results, f"{name}/real", "experiment.train, evaluation and peers"):
+            with stage(results, f"{name}/real", "experiment.train_and_evaluate"):
                 results["real"][name] = real_run(settings[name], plan)
     if "grid" not in skip:
         with stage(results, "grid", "data, evaluation and peers of every cell"):

@@ -60,6 +60,7 @@ class ModelConfig:
     gamma_tc: float = 2.0
     tc_start_epoch: int = 0
     reencode_every: int = 0  # evaluation/prediction: decode and re-encode every r steps (0: never, the paper)
+    ensemble: str = "none"  # headline prediction: each seed ("none"), or the seeds' "mean" or "median"
     gamma_stab: float = 0.0  # latent stability penalty weight (0: off, the paper)
     stab_radius: float = 1.0  # penalise spectral norms of A~ + B~ u above this, u over the input range
 
@@ -120,6 +121,7 @@ _CHOICES = {
     "data.eval_ics": ("dataset_tail", "window_tail"),
     "data.split": ("test", "validation"),
     "train.batching": (None, "vmap", "map"),
+    "model.ensemble": ("none", "mean", "median"),
 }
 
 

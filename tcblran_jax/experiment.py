@@ -178,14 +178,16 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     timing = {"compile_s": 0.0, "train_s": 0.0, "devices": int(mesh.size), "steps_per_epoch": steps_per_epoch}
     epochs = num_epochs(cfg, steps_per_epoch)
     batching = t_cfg.batching or train_lib.default_batching(step_cfg)
+    compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
     epoch = start
     while epoch < epochs:
         n = min(t_cfg.log_every, epochs - epoch)
         t0 = time.perf_counter()
-        compiled = train_lib.run_epochs_seeds.lower(state, windows, jnp.int32(epoch), cfg=step_cfg, num_epochs=n,
-                                                    mesh=mesh, batching=batching).compile()
+        if n not in compiled:
+            compiled[n] = train_lib.run_epochs_seeds.lower(
+                state, windows, jnp.int32(epoch), cfg=step_cfg, num_epochs=n, mesh=mesh, batching=batching).compile()
         t1 = time.perf_counter()
-        state, metrics = compiled(state, windows, jnp.int32(epoch))
+        state, metrics = compiled[n](state, windows, jnp.int32(epoch))
         jax.block_until_ready(state)
         t2 = time.perf_counter()
         timing["compile_s"] += t1 - t0
@@ -215,6 +217,7 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
     """
     cfg = config_lib.validate(config_lib.to_config(cfg))
     os.makedirs(out_dir, exist_ok=True)
+    ckpt_lib.write_atomic(os.path.join(out_dir, "config.yaml"), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
     t0 = time.perf_counter()
     dataset = build_dataset(cfg)
     timing = {"data_s": time.perf_counter() - t0, "backend": jax.default_backend()}
@@ -238,6 +241,8 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
         t1 = time.perf_counter()
         results["evaluation"] = eval_lib.evaluate(spec, state["params"], dataset, state["diverged"],
                                                   reencode_every=cfg.model.reencode_every)
+        if cfg.model.ensemble != "none":  # the configured headline: one ensemble prediction per IC
+            results["evaluation"]["headline"] = results["evaluation"]["ensemble"][cfg.model.ensemble]["summary"]
         timing["eval_s"] = time.perf_counter() - t1
         t2 = time.perf_counter()
         results["peers"] = eval_lib.evaluate_peers(dataset, cfg.peers)
@@ -246,7 +251,7 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
 
         plots.error_vs_time({cfg.model.name: results["evaluation"]["error_vs_time"]}, dataset.dt,
                             os.path.join(out_dir, "error_vs_time"), title=f"{dataset.info['system']}: error vs time")
-        summary = results["evaluation"]["summary"]
+        summary = results["evaluation"].get("headline", results["evaluation"]["summary"])
         log.info("%s error over %d ICs x %d seeds: mean %.4g median %.4g", dataset.info["split"],
                  dataset.eval_y.shape[0], cfg.train.seeds, summary["mean"] or float("nan"), summary["median"] or float("nan"))
         for name, peer in results["peers"].items():

@@ -57,7 +57,8 @@ def run(args: dict) -> dict:
     y = eval_lib.predict(spec, params, scaler, y0, u, reencode_every=results["config"]["model"]["reencode_every"])
     diverged = {d["seed"] for d in results["diverged"]}
     kept = [s for s in range(y.shape[0]) if s not in diverged] or list(range(y.shape[0]))
-    out = {"y": y, "y_mean": y[kept].mean(axis=0), "seeds_in_mean": np.asarray(kept)}
+    out = {"y": y, "y_mean": y[kept].mean(axis=0), "y_median": np.median(y[kept], axis=0),
+           "seeds_in_mean": np.asarray(kept)}
     buffer = io.BytesIO()
     np.savez(buffer, **out)
     ckpt_lib.write_bytes_atomic(args["output"], buffer.getvalue())

@@ -13,7 +13,8 @@ from tcblran_jax import checkpoint as ckpt_lib
 
 SYSTEMS = ("pendulum", "vdp", "duffing")
 NOISES = ("clean", "20db")
-MODELS = ("blran", "tcblran")
+MODELS = ("blran", "tcblran", "tcblran_plus")  # table order
+PAPER_MODELS = ("blran", "tcblran")
 
 
 def load_runs(runs_dir: str) -> dict:
@@ -35,9 +36,10 @@ def _errors(results: dict) -> np.ndarray:
 
 def _row(results: dict) -> dict:
     ev = results["evaluation"]
+    head = ev.get("headline", ev["summary"])
     return {
-        "mean": ev["summary"]["mean"], "median": ev["summary"]["median"],
-        "seed_mean_std": ev["seed_means"]["std"], "nonfinite": ev["summary"]["nonfinite"],
+        "mean": head["mean"], "median": head["median"],
+        "seed_mean_std": ev["seed_means"]["std"], "nonfinite": head["nonfinite"],
         "diverged_seeds": ev["num_diverged_seeds"], "seeds": len(ev["per_seed"]),
     }
 
@@ -55,6 +57,10 @@ def summarize_runs(runs: dict) -> dict:
     return table
 
 
+def _index(options: tuple, value: str) -> int:
+    return options.index(value) if value in options else len(options)
+
+
 def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.3g}"
 
@@ -62,12 +68,14 @@ def _fmt(v) -> str:
 def markdown_table(table: dict) -> str:
     """Mean / median error per setting; the model columns add the std of the seed means."""
     peers = sorted({p for e in table.values() for p in e["peers"]})
-    head = ["setting"] + [m for m in MODELS] + peers
+    models = [m for m in MODELS if any(m in e["models"] for e in table.values())]
+    head = ["setting"] + models + peers
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for key in sorted(table, key=lambda k: (SYSTEMS.index(table[k]["system"]) if table[k]["system"] in SYSTEMS else 9, k)):
+    order = lambda k: (_index(SYSTEMS, table[k]["system"]), _index(NOISES, table[k]["noise"]), k)
+    for key in sorted(table, key=order):
         e = table[key]
         cells = [key]
-        for m in MODELS:
+        for m in models:
             r = e["models"].get(m)
             cells.append("-" if r is None else
                          f"{_fmt(r['mean'])} / {_fmt(r['median'])} (±{_fmt(r['seed_mean_std'])})"
@@ -138,6 +146,15 @@ def _trajectory_figure(runs: dict, system: str, fig_dir: str) -> list[str]:
     t = dataset.dt * np.arange(dataset.eval_y.shape[1])
     return plots.trajectory_plot(t, dataset.eval_y[0] @ basis, preds, os.path.join(fig_dir, f"trajectory_{system}"),
                                  title=f"{system}: one test IC, clean training data")
+
+
+def previous_summary(out_dir: str) -> dict:
+    """The existing `summary.json` of `out_dir`, or `{}`."""
+    try:
+        with open(os.path.join(out_dir, "summary.json")) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError):
+        return {}
 
 
 def write_report(out_dir: str, *, wall_s: float | None = None, command: str = "") -> dict:

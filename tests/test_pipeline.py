@@ -95,3 +95,18 @@ def test_from_file_trains_and_evaluates_on_the_files_test_arrays(tmp_path):
     per_seed = results["evaluation"]["per_seed"]
     assert len(per_seed) == 2 and all(len(s["per_ic"]) == 4 for s in per_seed)
     assert all(np.isfinite(s["mean"]) for s in per_seed)
+
+
+def test_ablation_chooses_on_validation_only(grid):
+    proc = cli("experiments.ablate", "--out", str(grid))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = json.loads((grid / "ablation.json").read_text())
+    assert len(table) == 4
+    for entry in table.values():
+        medians = {k: v["validation"]["median"] for k, v in entry["options"].items()}
+        assert entry["chosen"] == min(medians, key=lambda k: medians[k])
+        assert set(entry["test"]) == {"chosen", "paper"}
+    paper = table["pendulum/clean/tcblran"]["test"]["paper"]
+    results = json.loads((grid / "runs" / "pendulum_clean_tcblran" / "results.json").read_text())
+    assert abs(paper["median"] - results["evaluation"]["summary"]["median"]) < 1e-9  # the same test set
+    assert (grid / "ablation.md").exists()

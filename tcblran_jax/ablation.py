@@ -1,0 +1,89 @@
+"""Evaluation-time options chosen on validation trajectories only, then scored once on the test set.
+
+For every finished run of the grid, each option (re-encoding period r, ensemble over the seeds)
+is scored on the validation split (a second trajectory with its own inputs, disjoint from the
+test set); the option with the lowest validation median per setting is then scored on the test
+split. The test set is never used to choose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tcblran_jax import config as config_lib
+from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import experiment
+
+REENCODE = (0, 1, 2, 5, 10, 25)
+ENSEMBLES = ("none", "mean", "median")
+
+
+def option_errors(spec, params, diverged, dataset, reencode_every: int, how: str) -> np.ndarray:
+    """Per-trajectory errors of one option: `(kept seeds x N,)` for `none`, `(N,)` for an ensemble."""
+    y_hat = eval_lib.predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u,
+                             reencode_every=reencode_every)
+    if how != "none":
+        with np.errstate(all="ignore"):
+            return eval_lib.trajectory_errors(eval_lib.ensemble(y_hat, diverged, how), dataset.eval_y,
+                                              dataset.state_basis)[0]
+    errors, _ = eval_lib.trajectory_errors(y_hat, dataset.eval_y[None], dataset.state_basis)
+    kept = ~np.asarray(diverged, bool)
+    return errors[kept].ravel() if kept.any() else errors.ravel()
+
+
+def _score(errors: np.ndarray) -> dict:
+    finite = errors[np.isfinite(errors)]
+    return {"mean": float(finite.mean()) if finite.size else None,
+            "median": float(np.median(errors)) if errors.size else None,
+            "nonfinite": int(errors.size - finite.size)}
+
+
+def ablate_run(run_dir: str) -> dict:
+    """Validation scores of every option for one run, the chosen option, and its test score."""
+    spec, params, _, results = experiment.load_run(run_dir)
+    cfg = config_lib.to_config(results["config"])
+    diverged = np.array([s["diverged"] for s in results["evaluation"]["per_seed"]])
+    validation = experiment.build_dataset(cfg, split="validation")
+    options = {}
+    for r in REENCODE:
+        for how in ENSEMBLES:
+            options[f"r={r or 'inf'},{how}"] = {"reencode_every": r, "ensemble": how,
+                                                "validation": _score(option_errors(spec, params, diverged, validation, r, how))}
+    rank = lambda k: (options[k]["validation"]["median"] is None, options[k]["validation"]["median"] or 0.0)
+    chosen = min(options, key=rank)
+    test = experiment.build_dataset(cfg, split="test")
+    pick = options[chosen]
+    paper = "r=inf,none"
+    return {
+        "options": options,
+        "chosen": chosen,
+        "test": {
+            "chosen": _score(option_errors(spec, params, diverged, test, pick["reencode_every"], pick["ensemble"])),
+            "paper": _score(option_errors(spec, params, diverged, test, 0, "none")),
+        },
+        "paper_option": paper,
+    }
+
+
+STANDARD_PEERS = ("dmdc", "edmdc", "bilinear_edmd")
+RELIFT_PEERS = ("edmdc_relift", "bilinear_edmd_relift")
+
+
+def recommended_table(runs: dict) -> str:
+    """Test errors per setting: BLRAN, tcBLRAN (paper), tcBLRAN + seed-median ensemble, best peers."""
+    fmt = lambda s: "n/a" if s["mean"] is None else f"{s['mean']:.3g} / {s['median']:.3g}" + (
+        f" ({s['nonfinite']} inf)" if s["nonfinite"] else "")
+    lines = ["| setting | BLRAN | tcBLRAN (paper) | tcblran_plus (median ensemble) | best standard peer | best re-lifting peer |",
+             "|---|---|---|---|---|---|"]
+    for system in ("pendulum", "vdp", "duffing"):
+        for noise in ("clean", "20db"):
+            bl, tc = runs.get((system, noise, "blran")), runs.get((system, noise, "tcblran"))
+            if bl is None or tc is None:
+                continue
+            def best(names):
+                peers = {k: v["summary"] for k, v in tc.get("peers", {}).items() if k in names}
+                k = min(peers, key=lambda k: np.inf if peers[k]["median"] is None else peers[k]["median"])
+                return f"{k}: {fmt(peers[k])}"
+            lines.append(f"| {system}/{noise} | {fmt(bl['evaluation']['summary'])} | {fmt(tc['evaluation']['summary'])} | "
+                         f"{fmt(tc['evaluation']['ensemble']['median']['summary'])} | {best(STANDARD_PEERS)} | {best(RELIFT_PEERS)} |")
+    return "\n".join(lines)

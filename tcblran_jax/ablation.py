@@ -82,6 +82,8 @@ def recommended_table(runs: dict) -> str:
                 continue
             def best(names):
                 peers = {k: v["summary"] for k, v in tc.get("peers", {}).items() if k in names}
+                if not peers:
+                    return "-"
                 k = min(peers, key=lambda k: np.inf if peers[k]["median"] is None else peers[k]["median"])
                 return f"{k}: {fmt(peers[k])}"
             lines.append(f"| {system}/{noise} | {fmt(bl['evaluation']['summary'])} | {fmt(tc['evaluation']['summary'])} | "

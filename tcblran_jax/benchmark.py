@@ -46,7 +46,8 @@ SETTINGS = {  # the paper settings whose step time is measured
     "pendulum": ("system=pendulum", "noise=clean", "model=tcblran"),
     "vdp": ("system=vdp", "noise=clean", "model=tcblran"),
 }
-GRID = tuple((s, n, m) for s in report.SYSTEMS for n in report.NOISES for m in report.MODELS)
+PAPER_MODELS = getattr(report, "PAPER_MODELS", report.MODELS)
+GRID = tuple((s, n, m) for s in report.SYSTEMS for n in report.NOISES for m in PAPER_MODELS)  # what reproduce runs
 TARGETS = {  # the issue's targets on a 2-core CPU, float32
     "real_loop_ms_per_step": 4.0,  # 10 pendulum seeds, everything in the loop amortised per step
     "real_loop_vs_single_loop": 0.2,  # ... over the 10 x single-seed loop of the same run
@@ -98,6 +99,7 @@ def cpu_model() -> str:
 
 
 def _version(module: str) -> str | None:
+    """A module's `__version__` (None if it is missing)."""
     try:
         return __import__(module).__version__
     except (ImportError, AttributeError):
@@ -130,6 +132,7 @@ def _proc_stat_busy_s() -> float | None:
 
 
 def _own_cpu_s() -> float:
+    """CPU seconds (user + system, all threads) this process has used."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
 
@@ -218,12 +221,15 @@ class Placed:
 
     @property
     def devices(self) -> int:
+        """Devices on the seed mesh."""
         return int(self.mesh.size)
 
 
 def chunk_options(setting: Setting, mesh, batching: str | None = None) -> dict:
-    """The static options `experiment.train` gives `run_epochs_seeds` (where this version takes them):
-    the seed mesh, and the seed batching (`batching`, else `train.batching`, else the default)."""
+    """The static options `experiment.train` gives `run_epochs_seeds`, where this version takes them.
+
+    The seed mesh, and the seed batching: `batching`, else `train.batching`, else the default.
+    """
     params = inspect.signature(train_lib.run_epochs_seeds).parameters
     options = {"mesh": mesh} if "mesh" in params else {}
     if "batching" in params:
@@ -274,8 +280,10 @@ class Group:
 
 
 def time_rounds(groups: list[Group], calls: int, warmup: int, num_epochs: int, total_epochs: int) -> list[list[float]]:
-    """Per group, the wall seconds of each round after warm-up; the groups alternate within a round,
-    so a change of machine load hits them alike."""
+    """Per group, the wall seconds of each round after warm-up.
+
+    The groups alternate within a round, so a change of machine load hits them alike.
+    """
     times = [[] for _ in groups]
     for i in range(warmup + calls):
         epoch = chunk_epoch(i, num_epochs, total_epochs)
@@ -290,6 +298,7 @@ def time_rounds(groups: list[Group], calls: int, warmup: int, num_epochs: int, t
 
 
 def _stats_ms(per_call_s: list[float], steps_per_call: int) -> dict:
+    """Median, min and max milliseconds per step of calls of `steps_per_call` steps."""
     per_step = [1e3 * t / steps_per_call for t in per_call_s]
     return {
         "median_ms": statistics.median(per_step), "min_ms": min(per_step), "max_ms": max(per_step),
@@ -306,8 +315,10 @@ def chunk_shape(setting: Setting, plan: Plan) -> tuple[int, int, int]:
 
 
 def measure_seeds(setting: Setting, host_state: dict, single, plan: Plan, batching: str | None) -> dict:
-    """The chunk of stacked seeds in one program against the same seeds as single-seed programs
-    called one after another (`single`: the compiled one-seed chunk), interleaved."""
+    """Stacked seeds in one program against the same seeds as a loop of single-seed programs.
+
+    `single` is the compiled one-seed chunk; the two are timed interleaved (`time_rounds`).
+    """
     num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
     num_seeds = jax.tree.leaves(host_state)[0].shape[0]
     placed = place(setting, host_state, batching)
@@ -606,8 +617,10 @@ def reset_peak_rss() -> bool:
 
 
 def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
-    """Peak RSS of this process (all of it, and from after the data build) over compiling and
-    running two chunks of `num_seeds` seeds."""
+    """Peak RSS of this process over compiling and running two chunks of `num_seeds` seeds.
+
+    Reported for the whole process and from after the data build (the kernel's high-water mark reset).
+    """
     setting, _ = prepare(name, compose([*SETTINGS[name], *overrides]))
     after_data, data_peak = _status_mb("VmRSS"), _rss_mb()
     reset = reset_peak_rss()
@@ -671,6 +684,7 @@ def check_targets(results: dict) -> list[dict]:
 
 
 def _f(v, digits: int = 2) -> str:
+    """A table cell: None as '-', booleans as yes/no, floats rounded."""
     if v is None:
         return "-"
     if isinstance(v, bool):
@@ -781,6 +795,7 @@ def format_report(results: dict) -> str:
 
 
 def _comma(text: str) -> list[str]:
+    """The non-empty items of a comma list."""
     return [s.strip() for s in text.split(",") if s.strip()]
 
 

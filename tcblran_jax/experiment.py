@@ -154,7 +154,9 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     mesh = train_lib.seed_mesh(t_cfg.seeds, t_cfg.devices)
     windows = train_lib.replicate(windows, mesh)
     init_keys, shuffle_keys = train_lib.seed_keys(t_cfg.seed, t_cfg.seeds)
-    state = train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg)
+    t_init = time.perf_counter()
+    state = jax.block_until_ready(train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg))
+    t_init = time.perf_counter() - t_init
 
     ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, "checkpoints"))
     metrics_path = os.path.join(out_dir, METRICS)
@@ -175,7 +177,8 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
 
     steps_per_epoch = step_cfg.num_blocks
     schedule = lambda e: float(step_cfg.lr * step_cfg.lr_decay ** sum(e >= d for d in step_cfg.decay_epochs if d > 0))
-    timing = {"compile_s": 0.0, "train_s": 0.0, "devices": int(mesh.size), "steps_per_epoch": steps_per_epoch}
+    timing = {"init_s": t_init, "compile_s": 0.0, "train_s": 0.0, "devices": int(mesh.size),
+              "steps_per_epoch": steps_per_epoch}
     epochs = num_epochs(cfg, steps_per_epoch)
     batching = t_cfg.batching or train_lib.default_batching(step_cfg)
     compiled = {}  # chunk length -> executable: one compile per length (at most two per run)

@@ -154,9 +154,22 @@ def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs
         state, windows, first_epoch)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _init_params_seeds(init_keys, *, spec: model_lib.ModelSpec):
+    return jax.vmap(functools.partial(model_lib.init_params, spec))(init_keys)
+
+
 def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
-    return jax.vmap(functools.partial(init_state, cfg))(init_keys, shuffle_keys)
+    """`init_state` for stacked seeds; the parameter init compiles once per model shape."""
+    params = _init_params_seeds(init_keys, spec=cfg.spec)
+    num = init_keys.shape[0]
+    return {
+        "params": params,
+        "opt_state": jax.vmap(cfg.optimizer.init)(params),
+        "diverged": jnp.zeros((num,), bool),
+        "diverged_epoch": jnp.full((num,), -1, jnp.int32),
+        "shuffle_key": jax.vmap(jax.random.key_data)(shuffle_keys),
+    }
 
 
 def windows_to_device(windows: Windows, horizon: int) -> dict:

@@ -226,6 +226,16 @@ def _rank(name: str, a: np.ndarray, rank: int, form: str) -> None:
         raise DataError(f"{name}: expected rank {rank} {form}, got shape {a.shape}")
 
 
+def validate_rollout_inputs(y0, u, obs_dim: int, input_dim: int, names=("y0", "u")) -> None:
+    """Initial observations `(N, obs_dim)` and input sequences `(N, K, input_dim)` that belong together."""
+    _rank(names[0], y0, 2, "(N, n)")
+    _rank(names[1], u, 3, "(N, K, m)")
+    if y0.shape[1] != obs_dim:
+        raise DataError(f"{names[0]}: {y0.shape[1]} channels, expected {obs_dim}")
+    if u.shape[0] != y0.shape[0] or u.shape[2] != input_dim:
+        raise DataError(f"{names[1]}: shape {u.shape} does not match (N={y0.shape[0]}, K, m={input_dim})")
+
+
 def validate_trajectory(arrays: dict, *, min_samples: int = 2) -> dict:
     """Check and convert the arrays of a trajectory file; raises `DataError` naming the array."""
     missing = [k for k in _REQUIRED if k not in arrays]
@@ -254,14 +264,9 @@ def validate_trajectory(arrays: dict, *, min_samples: int = 2) -> dict:
         raise DataError(f"test arrays come together: got {present}, need all of {list(_OPTIONAL)}")
     if present:
         y0, tu, ty = out["test_y0"], out["test_u"], out["test_y"]
-        n, m = y.shape[1], u.shape[1]
-        _rank("test_y0", y0, 2, "(N, n)")
-        _rank("test_u", tu, 3, "(N, K, m)")
+        n = y.shape[1]
+        validate_rollout_inputs(y0, tu, n, u.shape[1], names=("test_y0", "test_u"))
         _rank("test_y", ty, 3, "(N, K+1, n)")
-        if y0.shape[1] != n:
-            raise DataError(f"test_y0: {y0.shape[1]} channels, y has {n}")
-        if tu.shape[0] != y0.shape[0] or tu.shape[2] != m:
-            raise DataError(f"test_u: shape {tu.shape} does not match (N={y0.shape[0]}, K, m={m})")
         if ty.shape != (y0.shape[0], tu.shape[1] + 1, n):
             raise DataError(f"test_y: shape {ty.shape}, expected {(y0.shape[0], tu.shape[1] + 1, n)}")
         if not np.allclose(ty[:, 0], y0):

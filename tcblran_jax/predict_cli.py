@@ -11,7 +11,7 @@ from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import experiment
 from tcblran_jax.config import ConfigError
-from tcblran_jax.data import DataError, _numeric, _rank, read_npz
+from tcblran_jax.data import DataError, _numeric, read_npz, validate_rollout_inputs
 
 _KEYS = ("run_dir", "input", "output")
 
@@ -42,12 +42,7 @@ def load_inputs(path: str, obs_dim: int, input_dim: int) -> tuple[np.ndarray, np
         if k not in arrays:
             raise DataError(f"input: missing array {k!r}; need y0 (N, n) and u (N, K, m)")
     y0, u = _numeric("y0", arrays["y0"]), _numeric("u", arrays["u"])
-    _rank("y0", y0, 2, "(N, n)")
-    _rank("u", u, 3, "(N, K, m)")
-    if y0.shape[1] != obs_dim:
-        raise DataError(f"y0: {y0.shape[1]} channels, the run was trained on {obs_dim}")
-    if u.shape[0] != y0.shape[0] or u.shape[2] != input_dim:
-        raise DataError(f"u: shape {u.shape}, expected (N={y0.shape[0]}, K, m={input_dim})")
+    validate_rollout_inputs(y0, u, obs_dim, input_dim)
     return y0, u
 
 

@@ -140,7 +140,8 @@ def _trajectory_figure(runs: dict, system: str, fig_dir: str) -> list[str]:
     preds = {}
     for model, r in chosen:
         spec, params, scaler, _ = experiment.load_run(r["run_dir"])
-        y_hat = eval_lib.predict(spec, params, scaler, dataset.eval_y[:1, 0], dataset.eval_u[:1])
+        y_hat = eval_lib.predict(spec, params, scaler, dataset.eval_y[:1, 0], dataset.eval_u[:1],
+                                 reencode_every=r["config"]["model"]["reencode_every"])
         kept = [s for s in range(y_hat.shape[0]) if not r["evaluation"]["per_seed"][s]["diverged"]] or [0]
         preds[f"{model} (seed median)"] = np.median(y_hat[kept, 0], axis=0) @ basis
     t = dataset.dt * np.arange(dataset.eval_y.shape[1])

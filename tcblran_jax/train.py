@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -55,18 +54,6 @@ def seed_keys(root_seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
     init = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(root, 0), s))(idx)
     shuffle = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(root, 1), s))(idx)
     return init, shuffle
-
-
-def init_state(cfg: StepConfig, key: jax.Array, shuffle_key: jax.Array) -> dict[str, Any]:
-    """One seed's training state: parameters, optimiser state, divergence flag, keys."""
-    params = model_lib.init_params(cfg.spec, key)
-    return {
-        "params": params,
-        "opt_state": cfg.optimizer.init(params),
-        "diverged": jnp.zeros((), bool),
-        "diverged_epoch": jnp.full((), -1, jnp.int32),
-        "shuffle_key": jax.random.key_data(shuffle_key),
-    }
 
 
 def _all_finite(tree) -> jax.Array:
@@ -160,7 +147,10 @@ def _init_params_seeds(init_keys, *, spec: model_lib.ModelSpec):
 
 
 def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
-    """`init_state` for stacked seeds; the parameter init compiles once per model shape."""
+    """Stacked training states: parameters, optimiser state, divergence flags, shuffle keys.
+
+    The parameter init compiles once per model shape (not per `StepConfig`).
+    """
     params = _init_params_seeds(init_keys, spec=cfg.spec)
     num = init_keys.shape[0]
     return {

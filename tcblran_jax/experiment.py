@@ -151,7 +151,10 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     windows = train_lib.windows_to_device(
         data_lib.training_windows(dataset.y_train_scaled, dataset.u_train, horizon), horizon
     )
-    mesh = train_lib.seed_mesh(t_cfg.seeds, t_cfg.devices)
+    max_devices = t_cfg.devices
+    if step_cfg.spec.discretization == "expm" and jax.default_backend() == "cpu":
+        max_devices = 1  # batched LAPACK calls (expm's solve) hung when two host devices ran them at once
+    mesh = train_lib.seed_mesh(t_cfg.seeds, max_devices)
     windows = train_lib.replicate(windows, mesh)
     init_keys, shuffle_keys = train_lib.seed_keys(t_cfg.seed, t_cfg.seeds)
     t_init = time.perf_counter()

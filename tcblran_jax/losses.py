@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -75,8 +76,25 @@ def stability_penalty(params, u_bound: float, radius: float):
     corners = jnp.array(list(itertools.product((-1.0, 1.0), repeat=m)), params["A"].dtype) * u_bound
     us = jnp.concatenate([jnp.zeros((1, m), corners.dtype), corners])
     mats = params["A"][None] + jnp.einsum("cm,mij->cij", us, params["B"])
-    norms = jnp.linalg.norm(mats, ord=2, axis=(-2, -1))
+    norms = jax.vmap(spectral_norm)(mats)
     return jnp.sum(jnp.square(jax.nn.relu(norms - radius)))
+
+
+def spectral_norm(mat, iterations: int = 50):
+    """Largest singular value by power iteration on `mat^T mat` (matmuls only).
+
+    Avoids the LAPACK SVD, whose batched custom call deadlocked when seeds ran on two XLA:CPU
+    host devices at once.
+    """
+    gram = mat.T @ mat
+    v = jnp.zeros_like(mat[0]) + 1.0 / math.sqrt(mat.shape[1])  # derived from mat: same sharding type
+
+    def body(_, v):
+        w = gram @ v
+        return w / jnp.maximum(jnp.linalg.norm(w), 1e-30)
+
+    v = jax.lax.fori_loop(0, iterations, body, v)
+    return jnp.linalg.norm(mat @ v)
 
 
 def total_loss(spec: model_lib.ModelSpec, params, batch, weights: LossWeights, tc_on=True):

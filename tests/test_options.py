@@ -90,3 +90,9 @@ def test_training_length_in_steps(compose):
         config_lib.validate(compose(["train.steps=0"]))
     with pytest.raises(config_lib.ConfigError, match="model.reencode_every"):
         config_lib.validate(compose(["model.reencode_every=-1"]))
+
+
+def test_spectral_norm_matches_numpy():
+    mats = np.random.default_rng(3).normal(size=(5, 12, 12)).astype(np.float32) / 3
+    got = jax.vmap(losses_lib.spectral_norm)(jnp.asarray(mats))
+    np.testing.assert_allclose(got, np.linalg.norm(mats, ord=2, axis=(1, 2)), rtol=2e-3)

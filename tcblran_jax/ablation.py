@@ -73,7 +73,7 @@ def recommended_table(runs: dict) -> str:
     """Test errors per setting: BLRAN, tcBLRAN (paper), tcBLRAN + seed-median ensemble, best peers."""
     fmt = lambda s: "n/a" if s["mean"] is None else f"{s['mean']:.3g} / {s['median']:.3g}" + (
         f" ({s['nonfinite']} inf)" if s["nonfinite"] else "")
-    lines = ["| setting | BLRAN | tcBLRAN (paper) | tcblran_plus (median ensemble) | best standard peer | best re-lifting peer |",
+    lines = ["| setting | BLRAN | tcBLRAN (paper) | tcBLRAN + seed-median ensemble | best standard peer | best re-lifting peer |",
              "|---|---|---|---|---|---|"]
     for system in ("pendulum", "vdp", "duffing"):
         for noise in ("clean", "20db"):
@@ -88,4 +88,20 @@ def recommended_table(runs: dict) -> str:
                 return f"{k}: {fmt(peers[k])}"
             lines.append(f"| {system}/{noise} | {fmt(bl['evaluation']['summary'])} | {fmt(tc['evaluation']['summary'])} | "
                          f"{fmt(tc['evaluation']['ensemble']['median']['summary'])} | {best(STANDARD_PEERS)} | {best(RELIFT_PEERS)} |")
+    return "\n".join(lines)
+
+
+def compare_training_options(base: dict, options: dict[str, dict]) -> str:
+    """Validation medians of retrained option grids against the paper's runs (per seed / ensemble).
+
+    `base` and each `options[name]` are `ablation.json` tables; only runs present in both are compared.
+    """
+    lines = ["| run | option | validation median, per seed: paper -> option | seed-median ensemble: paper -> option |",
+             "|---|---|---|---|"]
+    for name, table in options.items():
+        for key in sorted(set(base) & set(table)):
+            b, o = base[key]["options"], table[key]["options"]
+            cells = [f"{b[k]['validation']['median']:.3g} -> {o[k]['validation']['median']:.3g}"
+                     for k in ("r=inf,none", "r=inf,median")]
+            lines.append(f"| {key} | {name} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines)

@@ -96,3 +96,12 @@ def test_spectral_norm_matches_numpy():
     mats = np.random.default_rng(3).normal(size=(5, 12, 12)).astype(np.float32) / 3
     got = jax.vmap(losses_lib.spectral_norm)(jnp.asarray(mats))
     np.testing.assert_allclose(got, np.linalg.norm(mats, ord=2, axis=(1, 2)), rtol=2e-3)
+
+
+def test_tcblran_plus_is_table_one_plus_the_validated_options(compose):
+    plus, paper = compose(["system=vdp", "noise=20db", "model=tcblran_plus"]), compose(["system=vdp", "noise=20db"])
+    assert (plus.model.gamma_stab, plus.model.ensemble) == (1.0, "median")
+    for field in ("hidden", "k_m", "k_tm", "gamma_fwd", "gamma_tc", "latent_dim"):
+        assert getattr(plus.model, field) == getattr(paper.model, field), field
+    assert (plus.train.weight_decay, plus.train.batch_size) == (paper.train.weight_decay, paper.train.batch_size)
+    assert (paper.model.gamma_stab, paper.model.ensemble, paper.model.reencode_every) == (0.0, "none", 0)

@@ -18,15 +18,19 @@ REENCODE = (0, 1, 2, 5, 10, 25)
 ENSEMBLES = ("none", "mean", "median")
 
 
-def option_errors(spec, params, diverged, dataset, reencode_every: int, how: str) -> np.ndarray:
-    """Per-trajectory errors of one option: `(kept seeds x N,)` for `none`, `(N,)` for an ensemble."""
-    y_hat = eval_lib.predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u,
-                             reencode_every=reencode_every)
+def _predict(spec, params, dataset, reencode_every: int) -> np.ndarray:
+    return eval_lib.predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u,
+                            reencode_every=reencode_every)
+
+
+def option_errors(y_hat_S: np.ndarray, diverged, dataset, how: str) -> np.ndarray:
+    """Per-trajectory errors of one option from the seeds' predictions `(S, N, K+1, n)`:
+    `(kept seeds x N,)` for `none`, `(N,)` for an ensemble."""
     if how != "none":
         with np.errstate(all="ignore"):
-            return eval_lib.trajectory_errors(eval_lib.ensemble(y_hat, diverged, how), dataset.eval_y,
+            return eval_lib.trajectory_errors(eval_lib.ensemble(y_hat_S, diverged, how), dataset.eval_y,
                                               dataset.state_basis)[0]
-    errors, _ = eval_lib.trajectory_errors(y_hat, dataset.eval_y[None], dataset.state_basis)
+    errors, _ = eval_lib.trajectory_errors(y_hat_S, dataset.eval_y[None], dataset.state_basis)
     kept = ~np.asarray(diverged, bool)
     return errors[kept].ravel() if kept.any() else errors.ravel()
 
@@ -46,9 +50,10 @@ def ablate_run(run_dir: str) -> dict:
     validation = experiment.build_dataset(cfg, split="validation")
     options = {}
     for r in REENCODE:
+        y_hat = _predict(spec, params, validation, r)  # one rollout per r serves every ensemble choice
         for how in ENSEMBLES:
             options[f"r={r or 'inf'},{how}"] = {"reencode_every": r, "ensemble": how,
-                                                "validation": _score(option_errors(spec, params, diverged, validation, r, how))}
+                                                "validation": _score(option_errors(y_hat, diverged, validation, how))}
     rank = lambda k: (options[k]["validation"]["median"] is None, options[k]["validation"]["median"] or 0.0)
     chosen = min(options, key=rank)
     test = experiment.build_dataset(cfg, split="test")
@@ -58,8 +63,9 @@ def ablate_run(run_dir: str) -> dict:
         "options": options,
         "chosen": chosen,
         "test": {
-            "chosen": _score(option_errors(spec, params, diverged, test, pick["reencode_every"], pick["ensemble"])),
-            "paper": _score(option_errors(spec, params, diverged, test, 0, "none")),
+            "chosen": _score(option_errors(_predict(spec, params, test, pick["reencode_every"]), diverged, test,
+                                           pick["ensemble"])),
+            "paper": _score(option_errors(_predict(spec, params, test, 0), diverged, test, "none")),
         },
         "paper_option": paper,
     }

@@ -278,19 +278,21 @@ def load_trajectory_file(path: str, *, min_samples: int = 2) -> dict:
     """Load and validate a `.npz` trajectory file (see `validate_trajectory`)."""
     if not path:
         raise DataError("data.path is empty: system=from_file needs data.path=FILE.npz")
+    return validate_trajectory(read_npz(path, "data.path"), min_samples=min_samples)
+
+
+def read_npz(path: str, label: str) -> dict:
+    """Every array of an `.npz` file; a missing or unreadable file is a `DataError` naming `label`.
+
+    The file is closed even when it is corrupt.
+    """
     if not os.path.isfile(path):
-        raise DataError(f"data.path={path!r}: no such file")
+        raise DataError(f"{label}={path!r}: no such file")
     try:
-        arrays = read_npz(path)
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
     except Exception as err:  # a corrupt or non-npz file
-        raise DataError(f"data.path={path!r}: not a readable .npz file ({err})") from None
-    return validate_trajectory(arrays, min_samples=min_samples)
-
-
-def read_npz(path: str) -> dict:
-    """Every array of an `.npz` file, with the file closed even when it is corrupt."""
-    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+        raise DataError(f"{label}={path!r}: not a readable .npz file ({err})") from None
 
 
 def file_dataset(

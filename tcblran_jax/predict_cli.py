@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import os
 
 import numpy as np
 
@@ -32,12 +31,7 @@ def parse_args(argv: list[str]) -> dict:
 
 def load_inputs(path: str, obs_dim: int, input_dim: int) -> tuple[np.ndarray, np.ndarray]:
     """`y0 (N, n)` and `u (N, K, m)` from an `.npz`, checked against the run's dimensions."""
-    if not os.path.isfile(path):
-        raise DataError(f"input={path!r}: no such file")
-    try:
-        arrays = read_npz(path)
-    except Exception as err:
-        raise DataError(f"input={path!r}: not a readable .npz file ({err})") from None
+    arrays = read_npz(path, "input")
     for k in ("y0", "u"):
         if k not in arrays:
             raise DataError(f"input: missing array {k!r}; need y0 (N, n) and u (N, K, m)")

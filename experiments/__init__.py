@@ -1,5 +1,11 @@
-"""Entry points. Importing this package, before JAX starts, gives XLA one host device per core
-(unless XLA_FLAGS already says otherwise), so the seed axis can be sharded across the cores."""
+"""Entry points. Importing this package, before JAX starts:
+
+- gives XLA one host device per core (unless XLA_FLAGS already says otherwise), so the seed axis
+  can be sharded across the cores;
+- turns on JAX's persistent compilation cache in `$XDG_CACHE_HOME/tcblran_jax/xla` (default
+  `~/.cache/...`) unless `JAX_COMPILATION_CACHE_DIR` is set (set it empty to switch it off), so a
+  resumed run, a rerun or another grid cell of the same shape skips the XLA compile.
+"""
 
 import os as _os
 
@@ -8,3 +14,7 @@ if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""
     _os.environ["XLA_FLAGS"] = (
         _os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_count}"
     ).strip()
+
+if "JAX_COMPILATION_CACHE_DIR" not in _os.environ:
+    _cache = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
+    _os.environ["JAX_COMPILATION_CACHE_DIR"] = _os.path.join(_cache, "tcblran_jax", "xla")

@@ -2,7 +2,7 @@
 
 `python -m experiments.benchmark [--quick] [--json PATH]` runs `main`. Every number comes from the
 real code paths: settings composed from `conf/` by Hydra, data from `experiment.build_dataset`,
-the compiled `train.run_epochs_seeds` chunk placed and configured as `experiment.train` does, and
+the compiled `train.run_chunk` placed and configured as `experiment.train` does, and
 `experiment.train_and_evaluate` itself for the numbers "inside the real training loop".
 """
 
@@ -13,7 +13,6 @@ import contextlib
 import dataclasses
 import functools
 import glob
-import inspect
 import json
 import logging
 import math
@@ -217,7 +216,7 @@ class Placed:
     state: dict
     windows: dict
     mesh: Any
-    options: dict  # the keywords of `run_epochs_seeds` besides `cfg` and `num_epochs`
+    options: dict  # the keywords of `train.run_chunk` besides `cfg` and `num_epochs`
 
     @property
     def devices(self) -> int:
@@ -226,16 +225,10 @@ class Placed:
 
 
 def chunk_options(setting: Setting, mesh, batching: str | None = None) -> dict:
-    """The static options `experiment.train` gives `run_epochs_seeds`, where this version takes them.
-
-    The seed mesh, and the seed batching: `batching`, else `train.batching`, else the default.
-    """
-    params = inspect.signature(train_lib.run_epochs_seeds).parameters
-    options = {"mesh": mesh} if "mesh" in params else {}
-    if "batching" in params:
-        default = getattr(train_lib, "default_batching", lambda cfg: "vmap")(setting.step_cfg)
-        options["batching"] = batching or getattr(setting.cfg.train, "batching", None) or default
-    return options
+    """The static options `experiment.train` gives the chunk: the seed mesh, and the seed
+    batching (`batching`, else `train.batching`, else `train.default_batching`)."""
+    default = train_lib.default_batching(setting.step_cfg)
+    return {"mesh": mesh, "batching": batching or setting.cfg.train.batching or default}
 
 
 def place(setting: Setting, host_state: dict, batching: str | None = None) -> Placed:
@@ -248,13 +241,29 @@ def place(setting: Setting, host_state: dict, batching: str | None = None) -> Pl
     return Placed(state, windows, mesh, chunk_options(setting, mesh, batching))
 
 
+@contextlib.contextmanager
+def no_persistent_cache():
+    """Compile without reading or writing JAX's persistent compilation cache."""
+    before = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before)
+
+
 def compile_chunk(step_cfg: train_lib.StepConfig, placed: Placed, num_epochs: int):
-    """The compiled chunk of `num_epochs` epochs, cold, and its lowering and compile wall times."""
+    """The compiled chunk of `num_epochs` epochs as `experiment.train` compiles it, cold (no
+    in-memory or persistent cache), with its lowering and compile wall times; called as
+    `chunk(state, windows, epoch)`."""
     jax.clear_caches()
-    lowered, lower_s = timed(train_lib.run_epochs_seeds.lower, placed.state, placed.windows, jnp.int32(0),
-                             cfg=step_cfg, num_epochs=num_epochs, **placed.options)
-    compiled, compile_s = timed(lowered.compile)
-    return compiled, {"lower_s": lower_s, "xla_s": compile_s, "compile_s": lower_s + compile_s}
+    hyper = train_lib.hyperparameters(step_cfg)
+    with no_persistent_cache():
+        lowered, lower_s = timed(train_lib.run_chunk.lower, placed.state, placed.windows, jnp.int32(0), hyper,
+                                 cfg=train_lib.compile_key(step_cfg), num_epochs=num_epochs, **placed.options)
+        compiled, compile_s = timed(lowered.compile)
+    chunk = lambda state, windows, epoch: compiled(state, windows, epoch, hyper)
+    return chunk, {"lower_s": lower_s, "xla_s": compile_s, "compile_s": lower_s + compile_s}
 
 
 def call_chunk(compiled, state, windows, epoch: int):

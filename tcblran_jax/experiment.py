@@ -185,15 +185,16 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     epochs = num_epochs(cfg, steps_per_epoch)
     batching = t_cfg.batching or train_lib.default_batching(step_cfg)
     compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
+    key, hyper = train_lib.compile_key(step_cfg), train_lib.hyperparameters(step_cfg)
     epoch = start
     while epoch < epochs:
         n = min(t_cfg.log_every, epochs - epoch)
         t0 = time.perf_counter()
         if n not in compiled:
-            compiled[n] = train_lib.run_epochs_seeds.lower(
-                state, windows, jnp.int32(epoch), cfg=step_cfg, num_epochs=n, mesh=mesh, batching=batching).compile()
+            compiled[n] = train_lib.run_chunk.lower(
+                state, windows, jnp.int32(epoch), hyper, cfg=key, num_epochs=n, mesh=mesh, batching=batching).compile()
         t1 = time.perf_counter()
-        state, metrics = compiled[n](state, windows, jnp.int32(epoch))
+        state, metrics = compiled[n](state, windows, jnp.int32(epoch), hyper)
         jax.block_until_ready(state)
         t2 = time.perf_counter()
         timing["compile_s"] += t1 - t0

@@ -38,13 +38,49 @@ class StepConfig:
 
     @property
     def optimizer(self) -> optax.GradientTransformation:
-        """Global-norm clipping, then AdamW under the piecewise-constant schedule (in steps)."""
-        boundaries = {int(e) * self.num_blocks: self.lr_decay for e in self.decay_epochs if e > 0}
-        schedule = optax.piecewise_constant_schedule(self.lr, boundaries)
+        """Global-norm clipping, then AdamW under the piecewise-constant schedule (in steps).
+
+        The learning rate, decay factor, weight decay and clip norm may be traced values (see
+        `hyperparameters`); the decay steps are static.
+        """
+        boundaries = sorted({int(e) * self.num_blocks for e in self.decay_epochs if e > 0})
+        lr, decay = self.lr, self.lr_decay
+
+        def schedule(count):  # optax.piecewise_constant_schedule, for a traced rate and factor
+            v = lr
+            for threshold in boundaries:
+                indicator = jnp.maximum(0.0, jnp.sign(threshold - count))
+                v = v * indicator + (1 - indicator) * decay * v
+            return v
+
         return optax.chain(
             optax.clip_by_global_norm(self.grad_clip),
             optax.adamw(schedule, weight_decay=self.weight_decay),
         )
+
+
+# The numbers a compiled chunk takes as arguments rather than constants, so that grid settings
+# differing only in them (BLRAN / tcBLRAN, clean / noisy, Table I weights) share one executable.
+TRACED = ("lr", "lr_decay", "weight_decay", "grad_clip", "tc_start_epoch")
+TRACED_WEIGHTS = ("gamma_id", "gamma_fwd", "gamma_tc")
+
+
+def hyperparameters(cfg: StepConfig) -> dict:
+    """The traced values of `cfg` as scalars (`tc_start_epoch` int32, the rest float32)."""
+    values = {k: getattr(cfg, k) for k in TRACED} | {k: getattr(cfg.weights, k) for k in TRACED_WEIGHTS}
+    return {k: jnp.asarray(v, jnp.int32 if k == "tc_start_epoch" else jnp.float32) for k, v in values.items()}
+
+
+def compile_key(cfg: StepConfig) -> StepConfig:
+    """`cfg` with its traced values blanked: the static part a compiled chunk is keyed on."""
+    weights = dataclasses.replace(cfg.weights, **dict.fromkeys(TRACED_WEIGHTS, 0.0))
+    return dataclasses.replace(cfg, weights=weights, **dict.fromkeys(TRACED, 0))
+
+
+def with_hyperparameters(cfg: StepConfig, hyper: dict) -> StepConfig:
+    """`cfg` carrying the (traced) values of `hyper`; the inverse of `compile_key`."""
+    weights = dataclasses.replace(cfg.weights, **{k: hyper[k] for k in TRACED_WEIGHTS})
+    return dataclasses.replace(cfg, weights=weights, **{k: hyper[k] for k in TRACED})
 
 
 def seed_keys(root_seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
@@ -116,18 +152,25 @@ def default_batching(cfg: StepConfig) -> str:
     return "map" if jax.default_backend() == "cpu" and large else "vmap"
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "num_epochs", "mesh", "batching"), donate_argnums=0)
 def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs: int,
                      mesh: Mesh | None = None, batching: str = "vmap"):
     """`run_epochs` over the leading seed axis of `state`; metrics `(S, num_epochs)`.
 
     The seed axis is split across `mesh` (one shard of seeds per device); on each device the
     local seeds are batched by `vmap`, or run one after another by `lax.map` (`batching="map"`).
-    Both give every seed exactly its single-seed computation.
+    Both give every seed exactly its single-seed computation. Compiles once per `compile_key(cfg)`.
     """
-    fn = functools.partial(run_epochs, cfg=cfg, num_epochs=num_epochs)
+    return run_chunk(state, windows, first_epoch, hyperparameters(cfg), cfg=compile_key(cfg),
+                     num_epochs=num_epochs, mesh=mesh, batching=batching)
 
-    def local(state, windows, first_epoch):
+
+@functools.partial(jax.jit, static_argnames=("cfg", "num_epochs", "mesh", "batching"), donate_argnums=0)
+def run_chunk(state, windows, first_epoch, hyper, *, cfg: StepConfig, num_epochs: int,
+              mesh: Mesh | None = None, batching: str = "vmap"):
+    """`run_epochs_seeds` as one jitted program: `cfg` static (a `compile_key`), `hyper` traced."""
+
+    def local(state, windows, first_epoch, hyper):
+        fn = functools.partial(run_epochs, cfg=with_hyperparameters(cfg, hyper), num_epochs=num_epochs)
         if batching == "vmap":
             return jax.vmap(fn, in_axes=(0, None, None))(state, windows, first_epoch)
         if batching == "map":
@@ -135,10 +178,10 @@ def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs
         raise ValueError(f"batching={batching!r}; allowed: ['vmap', 'map']")
 
     if mesh is None or mesh.size == 1:
-        return local(state, windows, first_epoch)
+        return local(state, windows, first_epoch, hyper)
     seeds, shared = PartitionSpec("seeds"), PartitionSpec()
-    return jax.shard_map(local, mesh=mesh, in_specs=(seeds, shared, shared), out_specs=(seeds, seeds))(
-        state, windows, first_epoch)
+    return jax.shard_map(local, mesh=mesh, in_specs=(seeds, shared, shared, shared), out_specs=(seeds, seeds))(
+        state, windows, first_epoch, hyper)
 
 
 @functools.partial(jax.jit, static_argnames=("spec",))

@@ -3,6 +3,8 @@ the learning-rate schedule and divergence containment."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -74,15 +76,15 @@ def test_chunk_is_compiled_once_for_a_shape(state3, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(train_lib, "run_epochs", counting)
-    before = train_lib.run_epochs_seeds._cache_size()
+    before = train_lib.run_chunk._cache_size()
     state, m1 = train_lib.run_epochs_seeds(_copy(state3), WINDOWS, jnp.int32(0), cfg=CFG, num_epochs=3)
     # at most one trace and one new executable for this shape (none if another test compiled it already)
-    assert len(traces) <= 1 and train_lib.run_epochs_seeds._cache_size() == before + len(traces)
-    size, count = train_lib.run_epochs_seeds._cache_size(), len(traces)
+    assert len(traces) <= 1 and train_lib.run_chunk._cache_size() == before + len(traces)
+    size, count = train_lib.run_chunk._cache_size(), len(traces)
     state, m2 = train_lib.run_epochs_seeds(state, WINDOWS, jnp.int32(3), cfg=CFG, num_epochs=3)
     state, m3 = train_lib.run_epochs_seeds(state, WINDOWS, jnp.int32(6), cfg=CFG, num_epochs=3)
     assert len(traces) == count, "a later chunk (another first epoch, same shapes) retraced"
-    assert train_lib.run_epochs_seeds._cache_size() == size, "a later chunk compiled again"
+    assert train_lib.run_chunk._cache_size() == size, "a later chunk compiled again"
     assert m1["loss"].shape == (3, 3) and m3["loss"].shape == (3, 3)
     assert np.all(np.isfinite(np.asarray(m3["loss"])))
     # the chunks trained: the losses went down from chunk to chunk
@@ -90,6 +92,32 @@ def test_chunk_is_compiled_once_for_a_shape(state3, monkeypatch):
     # and a different chunk length is a different program (the trace counter does see traces)
     train_lib.run_epochs_seeds(state, WINDOWS, jnp.int32(9), cfg=CFG, num_epochs=1)
     assert len(traces) == count + 1
+
+
+def test_settings_differing_in_traced_values_share_one_executable(state3):
+    """lr, decay factor, weight decay, clip norm, tc start and the loss weights are arguments, not
+    constants: changing them reuses the executable and gives what a fresh config of those values
+    gives (checked against the traced schedule and the loss, not against itself)."""
+    other = _step_config(lr=0.003, lr_decay=0.3, weight_decay=0.02, grad_clip=0.5, tc_start_epoch=1,
+                         weights=losses_lib.LossWeights(k_m=3, k_tm=2, gamma_id=0.5, gamma_fwd=2.0, gamma_tc=1.5))
+    assert train_lib.compile_key(other) == train_lib.compile_key(CFG)
+    train_lib.run_epochs_seeds(_copy(state3), WINDOWS, jnp.int32(0), cfg=CFG, num_epochs=2)
+    size = train_lib.run_chunk._cache_size()
+    out, metrics = train_lib.run_epochs_seeds(_copy(state3), WINDOWS, jnp.int32(0), cfg=other, num_epochs=2)
+    assert train_lib.run_chunk._cache_size() == size, "a change of traced values compiled again"
+    # the same two epochs, written out step by step with the other config's constants
+    st = _seed(_copy(state3), 0)
+    key = jax.random.wrap_key_data(st["shuffle_key"])
+    params, opt_state = st["params"], other.optimizer.init(st["params"])
+    for epoch in range(2):
+        for block in np.asarray(jax.random.permutation(jax.random.fold_in(key, epoch), 4)):
+            batch = {k: v[4 * block : 4 * block + 4] for k, v in WINDOWS.items()}
+            weights = other.weights if epoch >= 1 else dataclasses.replace(other.weights, gamma_tc=0.0)
+            grads = jax.grad(lambda p: losses_lib.total_loss(SPEC, p, batch, weights)[0])(params)
+            updates, opt_state = other.optimizer.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+    for got, want in zip(jax.tree.leaves(_seed(out["params"], 0)), jax.tree.leaves(params)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=1e-7)
 
 
 # ------------------------------------------------- seeds

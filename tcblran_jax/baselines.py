@@ -154,6 +154,16 @@ def _as_training(y, u) -> tuple[np.ndarray, np.ndarray]:
     return y, u
 
 
+def _transitions(y, u, extra) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`(yk, uk, yk1, samples)`: the one-step transitions of `(y, u)` and of every `extra`
+    trajectory (none across two of them), and all their samples."""
+    pairs = [(y, u), *(_as_training(*pair) for pair in extra)]
+    if any(a.shape[1] != y.shape[1] or b.shape[1] != u.shape[1] for a, b in pairs):
+        raise ValueError("extra trajectories must have the channels and inputs of y and u")
+    return (np.concatenate([a[:-1] for a, _ in pairs]), np.concatenate([b for _, b in pairs]),
+            np.concatenate([a[1:] for a, _ in pairs]), np.concatenate([a for a, _ in pairs]))
+
+
 def _as_test(model: Model, y0, u) -> tuple[np.ndarray, np.ndarray]:
     """Validate test inputs: y0 (N, n), u (N, K, m) matching the model."""
     y0 = np.asarray(y0, dtype=float)
@@ -482,7 +492,7 @@ def _cv_edmd(y, u, ranks, degrees, ridges, *, bilinear, relift):
 # --------------------------------------------------------------------------- public fits
 
 
-def fit_dmdc(y_TxN, u_Tm1xM, *, rank: int | None = None, ridge: float | None = 0.0) -> DMDcModel:
+def fit_dmdc(y_TxN, u_Tm1xM, *, rank: int | None = None, ridge: float | None = 0.0, extra=()) -> DMDcModel:
     """Fit DMDc ``z+ = A z + B u`` in the top-``rank`` POD basis of y (uncentered).
 
     Args:
@@ -491,6 +501,8 @@ def fit_dmdc(y_TxN, u_Tm1xM, *, rank: int | None = None, ridge: float | None = 0
       rank: POD rank in [1, min(T, n)]; None -> blocked CV over RANK_GRID.
       ridge: ridge relative to the largest squared singular value of the
         regressor; 0 -> minimum-norm least squares; None -> CV over RIDGE_GRID.
+      extra: more training trajectories ``((y, u), ...)``: the cross-validation runs on
+        ``(y_TxN, u_Tm1xM)``, the final fit on the transitions of all of them.
     """
     y, u = _as_training(y_TxN, u_Tm1xM)
     cv_mse = math.nan
@@ -502,12 +514,13 @@ def fit_dmdc(y_TxN, u_Tm1xM, *, rank: int | None = None, ridge: float | None = 0
         ranks = _rank_grid(y, cross_validation_folds(y.shape[0]), rank)
         ridges = list(RIDGE_GRID) if ridge is None else [ridge]
         (rank, ridge), cv_mse = _cv_dmdc(y, u, ranks, ridges)
-    _, v, _ = _pca(y, centered=False)
-    (model,) = _dmdc_models(v[:, :rank], y[:-1], u, y[1:], [ridge], rank)
+    yk, uk, yk1, samples = _transitions(y, u, extra)
+    _, v, _ = _pca(samples, centered=False)
+    (model,) = _dmdc_models(v[:, :rank], yk, uk, yk1, [ridge], rank)
     return dataclasses.replace(model, cv_mse=cv_mse)
 
 
-def _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear):
+def _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear, extra):
     y, u = _as_training(y_TxN, u_Tm1xM)
     cv_mse = math.nan
     if rank is not None:
@@ -523,14 +536,15 @@ def _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear):
         (rank, degree, ridge), cv_mse = _cv_edmd(
             y, u, ranks, degrees, ridges, bilinear=bilinear, relift=relift
         )
-    mean, v, scale = _pca(y, centered=True)
-    (model,) = _edmd_models(mean, v[:, :rank], scale, y[:-1], u, y[1:], rank=rank,
+    yk, uk, yk1, samples = _transitions(y, u, extra)
+    mean, v, scale = _pca(samples, centered=True)
+    (model,) = _edmd_models(mean, v[:, :rank], scale, yk, uk, yk1, rank=rank,
                             degree=degree, ridges=[ridge], bilinear=bilinear, relift=relift)
     return dataclasses.replace(model, cv_mse=cv_mse)
 
 
 def fit_edmdc(y_TxN, u_Tm1xM, *, rank: int | None = None, degree: int | None = None,
-              ridge: float | None = None, relift: bool = False) -> EDMDcModel:
+              ridge: float | None = None, relift: bool = False, extra=()) -> EDMDcModel:
     """Fit EDMDc ``psi+ = A psi + B u`` on monomials of the centered PCA coordinates.
 
     Args:
@@ -540,17 +554,18 @@ def fit_edmdc(y_TxN, u_Tm1xM, *, rank: int | None = None, degree: int | None = N
       degree: maximal monomial degree >= 1; None -> CV over DEGREE_GRID.
       ridge: relative ridge >= 0 (see fit_dmdc); None -> CV over RIDGE_GRID.
       relift: re-lift the predicted reduced state through the dictionary each step.
+      extra: more training trajectories (see fit_dmdc).
     """
-    return _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear=False)
+    return _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear=False, extra=extra)
 
 
 def fit_bilinear_edmd(y_TxN, u_Tm1xM, *, rank: int | None = None, degree: int | None = None,
-                      ridge: float | None = None, relift: bool = False) -> BilinearEDMDModel:
+                      ridge: float | None = None, relift: bool = False, extra=()) -> BilinearEDMDModel:
     """Fit Koopman bilinear EDMD ``psi+ = A psi + sum_i u_i B_i psi`` (args as fit_edmdc)."""
-    return _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear=True)
+    return _fit_edmd(y_TxN, u_Tm1xM, rank, degree, ridge, relift, bilinear=True, extra=extra)
 
 
-def fit_persistence(y_TxN, u_Tm1xM) -> PersistenceModel:
+def fit_persistence(y_TxN, u_Tm1xM, extra=()) -> PersistenceModel:
     """Fit the persistence peer ``y_k = y0`` (only the shapes are used)."""
     y, u = _as_training(y_TxN, u_Tm1xM)
     return PersistenceModel(n_channels=y.shape[1], n_inputs=u.shape[1])

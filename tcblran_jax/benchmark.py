@@ -191,7 +191,7 @@ def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
     _, second = timed(experiment.build_dataset, cfg)
     step_cfg = experiment.step_config(cfg, dataset)
     horizon = step_cfg.weights.horizon
-    windows = data_lib.training_windows(dataset.y_train_scaled, dataset.u_train, horizon)
+    windows = data_lib.dataset_windows(dataset, horizon, cfg.train.batch_size)
     return Setting(name, cfg, dataset, step_cfg, windows), {"first_s": first, "second_s": second}
 
 

@@ -42,6 +42,7 @@ class DataConfig:
     eval_steps: int = 250  # states per evaluation trajectory, x_0 ... x_{K-1}
     eval_ics: str = "dataset_tail"  # or "window_tail"
     split: str = "test"  # or "validation"
+    train_trajectories: int = 1  # simulated systems: more training trajectories from random initial states
 
 
 @dataclasses.dataclass
@@ -156,6 +157,9 @@ def validate(cfg: Config) -> Config:
         need(s.lift_dim >= len(s.x0), f"system.lift_dim={s.lift_dim} must be >= the state dimension {len(s.x0)}")
         need(d.num_eval >= 1 and d.num_eval <= s.num_samples, f"data.num_eval={d.num_eval} must lie in [1, {s.num_samples}]")
     need(d.eval_steps >= 2, f"data.eval_steps={d.eval_steps} must be >= 2")
+    need(d.train_trajectories >= 1, f"data.train_trajectories={d.train_trajectories} must be >= 1")
+    need(d.train_trajectories == 1 or s.name != "from_file",
+         "data.train_trajectories > 1 needs a simulated system (system=from_file reads one trajectory)")
     need(t.epochs >= 1, f"train.epochs={t.epochs} must be >= 1")
     need(t.steps is None or t.steps >= 1, f"train.steps={t.steps} must be >= 1 or null")
     need(m.reencode_every >= 0, f"model.reencode_every={m.reencode_every} must be >= 0 (0: never)")

@@ -71,7 +71,8 @@ class Scaler:
 class Dataset:
     """Everything a run needs: the (noisy, lifted) training window and a clean evaluation set.
 
-    `y_train (N_train, n)` raw observations, `u_train (N_train - 1, m)`; `state_basis (n, d)`
+    `y_train (N_train, n)` raw observations, `u_train (N_train - 1, m)` (and `extra_train`, more
+    trajectories of the same length); `state_basis (n, d)`
     maps observations back to states, `x = y @ state_basis`. Evaluation: `eval_y (N, K+1, n)`
     clean observations under `eval_u (N, K, m)`; `None` when the data brings no test set.
     """
@@ -84,6 +85,12 @@ class Dataset:
     eval_y: np.ndarray | None
     eval_u: np.ndarray | None
     info: dict
+    extra_train: tuple = ()  # further training trajectories `((y, u), ...)`, raw like y_train
+
+    @property
+    def train_trajectories(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Every training trajectory `(y (T, n), u (T-1, m))`, the paper's first."""
+        return [(self.y_train, self.u_train), *self.extra_train]
 
     @property
     def y_train_scaled(self) -> np.ndarray:
@@ -115,8 +122,14 @@ def simulated_dataset(
     eval_steps: int = 250,
     eval_ics: str = "dataset_tail",
     split: str = "test",
+    train_trajectories: int = 1,
 ) -> Dataset:
     """Simulate, lift, add noise, scale on the fit window, and build the evaluation set (SPEC 1, 5).
+
+    `train_trajectories > 1` adds trajectories of `n_train` samples under their own random inputs,
+    from initial states drawn uniformly in the box spanned by the first trajectory's training
+    states, with noise of the first trajectory's variance (the same sensor); the first trajectory
+    and the evaluation sets are unchanged.
 
     `split="test"` takes the paper's initial conditions (the last `num_eval` states of the
     dataset, or of the fit window with `eval_ics="window_tail"`); `split="validation"` takes
@@ -132,6 +145,11 @@ def simulated_dataset(
     y_clean = x @ q.T
     y_noisy = add_noise(k_noise, y_clean, snr_db)
     y_train, u_train = y_noisy[:n_train], u[: n_train - 1]
+    variance = 0.0 if snr_db is None else noise_variance(y_clean, snr_db)
+    extra = tuple(
+        _extra_trajectory(system, k, x[:n_train], q, n_train=n_train, dt=dt, u_max=u_max, hold=hold, variance=variance)
+        for k in jax.random.split(jax.random.fold_in(key, 7), train_trajectories - 1)
+    )
 
     if split == "validation":
         u_val = np.asarray(systems_lib.random_control(k_val, num_samples - 1, m, u_max=u_max, hold=hold))
@@ -152,20 +170,34 @@ def simulated_dataset(
     eval_x = systems_lib.simulate(system, ics, eval_u, dt)
     info = {
         "system": system.name,
-        "noise_variance": 0.0 if snr_db is None else noise_variance(y_clean, snr_db),
+        "noise_variance": variance,
         "snr_db": snr_db,
         "split": split,
+        "train_trajectories": train_trajectories,
     }
     return Dataset(
         y_train=y_train,
         u_train=u_train,
-        scaler=Scaler.fit(y_train, per_channel_scaling),
+        scaler=Scaler.fit(np.concatenate([y_train, *(y for y, _ in extra)]), per_channel_scaling),
         state_basis=q,
         dt=dt,
         eval_y=eval_x @ q.T,
         eval_u=eval_u,
         info=info,
+        extra_train=extra,
     )
+
+
+def _extra_trajectory(system, key, x_first, q, *, n_train, dt, u_max, hold, variance):
+    """One more noisy training trajectory `(y, u)` from a random state in the box of `x_first`."""
+    k_x0, k_u, k_noise = jax.random.split(key, 3)
+    low, high = x_first.min(axis=0), x_first.max(axis=0)
+    with jax.enable_x64(True):
+        x0 = low + (high - low) * np.asarray(jax.random.uniform(k_x0, low.shape, dtype=jnp.float64))
+        e = np.asarray(jax.random.normal(k_noise, (n_train, q.shape[0]), dtype=jnp.float64))
+    u = np.asarray(systems_lib.random_control(k_u, n_train - 1, system.input_dim, u_max=u_max, hold=hold), np.float64)
+    y = systems_lib.simulate(system, x0, u, dt) @ q.T + np.sqrt(variance) * e
+    return y, u
 
 
 # ---------------------------------------------------------------- training windows
@@ -197,6 +229,17 @@ def training_windows(y: np.ndarray, u: np.ndarray, horizon: int) -> Windows:
 def num_blocks(n_train: int, batch_size: int) -> int:
     """Batches per epoch: non-overlapping blocks of `batch_size` start indices (a partial tail is dropped)."""
     return n_train // batch_size
+
+
+def dataset_windows(dataset: Dataset, horizon: int, batch_size: int) -> Windows:
+    """The scaled training windows of every trajectory, each cut to whole batches and stacked, so
+    that block b of an epoch is `batch_size` consecutive windows of one trajectory."""
+    parts = []
+    for y, u in dataset.train_trajectories:
+        w = training_windows(dataset.scaler.scale(y), u, horizon)
+        keep = num_blocks(y.shape[0], batch_size) * batch_size
+        parts.append(Windows(w.y[:keep], w.u[:keep], w.mask[:keep]))
+    return Windows(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("y", "u", "mask")))
 
 
 def block_starts(block: int, batch_size: int) -> np.ndarray:

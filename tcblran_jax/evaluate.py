@@ -117,7 +117,7 @@ def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S, *,
 
 
 def evaluate_peers(dataset: Dataset, names) -> dict:
-    """Fit each classical peer on the (noisy, lifted, raw) training window and score it alike."""
+    """Fit each classical peer on the (noisy, lifted, raw) training trajectories and score it alike."""
     from tcblran_jax import baselines
 
     out = {}
@@ -125,7 +125,7 @@ def evaluate_peers(dataset: Dataset, names) -> dict:
         if name not in baselines.PEERS:
             raise ValueError(f"unknown peer {name!r}; allowed: {sorted(baselines.PEERS)}")
         with np.errstate(all="ignore"):  # a peer may blow up on long rollouts: that is its score
-            fitted = baselines.PEERS[name](dataset.y_train, dataset.u_train)
+            fitted = baselines.PEERS[name](dataset.y_train, dataset.u_train, extra=dataset.extra_train)
             y_hat = baselines.predict(fitted, dataset.eval_y[:, 0], dataset.eval_u)
             errors, vs_time = trajectory_errors(y_hat, dataset.eval_y, dataset.state_basis)
         hyper = {k: getattr(fitted, k) for k in ("rank", "degree", "ridge") if hasattr(fitted, k)}

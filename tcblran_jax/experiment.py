@@ -48,7 +48,7 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
         system, key=key, dt=s.dt, num_samples=s.num_samples, x0=s.x0, u_max=s.u_max, hold=s.hold,
         n_train=s.n_train, lift_dim=s.lift_dim, snr_db=cfg.noise.snr_db,
         per_channel_scaling=d.per_channel_scaling, num_eval=d.num_eval, eval_steps=d.eval_steps,
-        eval_ics=d.eval_ics, split=split or d.split,
+        eval_ics=d.eval_ics, split=split or d.split, train_trajectories=d.train_trajectories,
     )
 
 
@@ -70,8 +70,9 @@ def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.
     return train_lib.StepConfig(
         spec=model_spec(cfg, dataset),
         weights=losses_lib.LossWeights(m.k_m, m.k_tm, m.gamma_id, m.gamma_fwd, m.gamma_tc, m.gamma_stab,
-                                       m.stab_radius, float(np.max(np.abs(dataset.u_train)))),
-        batch_size=t.batch_size, num_blocks=data_lib.num_blocks(n_train, t.batch_size),
+                                       m.stab_radius, max(float(np.max(np.abs(u))) for _, u in dataset.train_trajectories)),
+        batch_size=t.batch_size,
+        num_blocks=len(dataset.train_trajectories) * data_lib.num_blocks(n_train, t.batch_size),
         tc_start_epoch=m.tc_start_epoch, lr=t.lr, lr_decay=t.lr_decay, decay_epochs=tuple(t.decay_epochs),
         weight_decay=t.weight_decay, grad_clip=t.grad_clip,
     )
@@ -148,9 +149,7 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     t_cfg = cfg.train
     step_cfg = step_config(cfg, dataset)
     horizon = step_cfg.weights.horizon
-    windows = train_lib.windows_to_device(
-        data_lib.training_windows(dataset.y_train_scaled, dataset.u_train, horizon), horizon
-    )
+    windows = train_lib.windows_to_device(data_lib.dataset_windows(dataset, horizon, t_cfg.batch_size), horizon)
     max_devices = t_cfg.devices
     if step_cfg.spec.discretization == "expm" and jax.default_backend() == "cpu":
         max_devices = 1  # batched LAPACK calls (expm's solve) hung when two host devices ran them at once

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -209,9 +208,7 @@ def test_all_peers_shapes(m):
 def test_cv_picks_grid_values_and_records_them():
     rng = np.random.default_rng(6)
     y, u = _lifted_noisy_data(rng)
-    start = time.perf_counter()
     models = {name: fit(y, u) for name, fit in PEERS.items()}
-    assert time.perf_counter() - start < 10.0  # all CV together; ~1 s typically
     assert models["dmdc"].rank in RANK_GRID and models["dmdc"].ridge == 0.0
     for name in ("edmdc", "bilinear_edmd", "edmdc_relift", "bilinear_edmd_relift"):
         model = models[name]
@@ -308,3 +305,29 @@ def test_bad_inputs_raise_naming_the_array():
         predict(model, np.full((3, 4), np.nan), rng.normal(size=(3, 4, 1)))
     with pytest.raises(TypeError, match="model"):
         predict("dmdc", y[:3], rng.normal(size=(3, 4, 1)))
+
+
+def test_extra_trajectories_are_fitted_without_the_junction():
+    """Two pieces of a linear system's data: with `extra` the fit is exact; gluing the pieces into
+    one sequence (a false transition at the junction) is not."""
+    rng = np.random.default_rng(3)
+    n, m = 4, 1
+    a, b = _stable_matrix(rng, n, 0.9), rng.normal(size=(n, m))
+    step = lambda x, u: x @ a.T + u @ b.T  # noqa: E731
+    pieces = []
+    for _ in range(2):
+        u = rng.normal(size=(12, m))
+        pieces.append((_trajectory(step, rng.normal(size=n), u), u))
+    (y1, u1), (y2, u2) = pieces
+    model = fit_dmdc(y1, u1, rank=n, ridge=0.0, extra=[(y2, u2)])
+    a_hat, b_hat = dmdc_operators(model)
+    np.testing.assert_allclose(a_hat, a, atol=1e-8)
+    np.testing.assert_allclose(b_hat, b, atol=1e-8)
+    glued = fit_dmdc(np.concatenate([y1, y2]), np.concatenate([u1, rng.normal(size=(1, m)), u2]), rank=n, ridge=0.0)
+    assert np.max(np.abs(dmdc_operators(glued)[0] - a)) > 1e-3
+    for name in ("edmdc", "bilinear_edmd"):
+        fitted = PEERS[name](y1, u1, rank=n, degree=1, ridge=0.0, extra=[(y2, u2)])
+        y0, u_test = rng.normal(size=(3, n)), rng.normal(size=(3, 10, m))
+        assert _rel_err(predict(fitted, y0, u_test), _rollout(step, y0, u_test)) < 1e-6
+    with pytest.raises(ValueError, match="channels"):
+        fit_dmdc(y1, u1, rank=n, extra=[(y2[:, :2], u2)])

@@ -438,3 +438,63 @@ def test_file_dataset_uses_the_file(tmp_path, key):
     assert ds.scaler.low == a["y"][:20].min()
     with pytest.raises(DataError):
         data_lib.file_dataset(str(path), key=key, n_train=51, snr_db=None)
+
+
+# ------------------------------------------------- several training trajectories
+
+
+def test_extra_training_trajectories_leave_the_paper_data_alone(pendulum_test_dataset):
+    base = pendulum_test_dataset
+    ds = simulated_dataset(make_system("pendulum"), key=jax.random.key(0), snr_db=None, train_trajectories=3,
+                           **DATASET_KW)
+    np.testing.assert_array_equal(ds.y_train, base.y_train)
+    np.testing.assert_array_equal(ds.eval_y, base.eval_y)
+    assert base.extra_train == () and len(ds.extra_train) == 2 and ds.info["train_trajectories"] == 3
+    q = ds.state_basis
+    x_first = base.y_train @ q
+    low, high = x_first.min(0), x_first.max(0)
+    starts = []
+    for y, u in ds.extra_train:
+        assert y.shape == (32, 64) and u.shape == (31, 1) and np.all(np.abs(u) <= 0.15)
+        x = y @ q
+        assert np.all((low <= x[0]) & (x[0] <= high)), "an extra trajectory starts outside the first one's box"
+        # each is the simulation of its own initial state under its own input (clean data)
+        np.testing.assert_allclose(x, simulate(make_system("pendulum"), x[0], u, 0.1), atol=1e-10)
+        starts.append(x[0])
+    assert np.linalg.norm(starts[0] - starts[1]) > 1e-3 and np.max(np.abs(ds.extra_train[0][1] - base.u_train)) > 0.01
+    # the scaler sees every training trajectory
+    all_y = np.concatenate([ds.y_train] + [y for y, _ in ds.extra_train])
+    assert ds.scaler.low == all_y.min() and ds.scaler.span == all_y.max() - all_y.min()
+
+
+def test_extra_trajectories_get_the_first_ones_noise_variance():
+    clean = simulated_dataset(make_system("pendulum"), key=jax.random.key(0), snr_db=None, train_trajectories=2,
+                              **DATASET_KW)
+    noisy = simulated_dataset(make_system("pendulum"), key=jax.random.key(0), snr_db=20.0, train_trajectories=2,
+                              **DATASET_KW)
+    noise = noisy.extra_train[0][0] - clean.extra_train[0][0]
+    assert noise.shape == (32, 64)
+    np.testing.assert_allclose(np.var(noise), noisy.info["noise_variance"], rtol=0.1)  # 2048 draws
+
+
+def test_dataset_windows_never_mix_two_trajectories():
+    rng = np.random.default_rng(1)
+    trajs = [(rng.normal(size=(10, 2)), rng.normal(size=(9, 1))) for _ in range(2)]
+    ds = data_lib.Dataset(y_train=trajs[0][0], u_train=trajs[0][1], scaler=Scaler(np.float64(0.0), np.float64(2.0)),
+                          state_basis=np.eye(2), dt=0.1, eval_y=None, eval_u=None, info={}, extra_train=(trajs[1],))
+    w = data_lib.dataset_windows(ds, horizon=3, batch_size=4)
+    assert w.y.shape == (16, 4, 2) and w.u.shape == (16, 3, 1)  # 2 whole batches per trajectory; tails dropped
+    for t, (y, u) in enumerate(trajs):
+        for j in range(8):
+            row = 8 * t + j
+            for k in range(4):
+                inside = j + k < 10
+                assert w.mask[row, k] == inside
+                if inside:
+                    np.testing.assert_array_equal(w.y[row, k], y[j + k] / 1.0 - 1.0)  # scaled: 2 (y - 0) / 2 - 1
+                if inside and k < 3 and j + k < 9:
+                    np.testing.assert_array_equal(w.u[row, k], u[j + k])
+    # one trajectory: the windows of the paper, cut to whole batches
+    one = data_lib.Dataset(**{**ds.__dict__, "extra_train": ()})
+    ref = training_windows(one.y_train_scaled, one.u_train, 3)
+    np.testing.assert_array_equal(data_lib.dataset_windows(one, 3, 4).y, ref.y[:8])

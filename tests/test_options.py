@@ -105,3 +105,17 @@ def test_tcblran_plus_is_table_one_plus_the_validated_options(compose):
         assert getattr(plus.model, field) == getattr(paper.model, field), field
     assert (plus.train.weight_decay, plus.train.batch_size) == (paper.train.weight_decay, paper.train.batch_size)
     assert (paper.model.gamma_stab, paper.model.ensemble, paper.model.reencode_every) == (0.0, "none", 0)
+
+
+def test_several_training_trajectories_train_on_all_of_them(compose):
+    one = compose(["train.seeds=1", "model.hidden=8"])
+    three = compose(["train.seeds=1", "model.hidden=8", "data.train_trajectories=3"])
+    ds1, ds3 = experiment.build_dataset(one), experiment.build_dataset(three)
+    s1, s3 = experiment.step_config(one, ds1), experiment.step_config(three, ds3)
+    assert (s1.num_blocks, s3.num_blocks) == (1, 3)  # one batch of 32 windows per trajectory per epoch
+    bound = max(float(np.abs(u).max()) for _, u in ds3.train_trajectories)
+    assert s3.weights.u_bound == bound and bound <= 0.15
+    with pytest.raises(config_lib.ConfigError, match="data.train_trajectories"):
+        config_lib.validate(compose(["data.train_trajectories=0"]))
+    with pytest.raises(config_lib.ConfigError, match="data.train_trajectories"):
+        config_lib.validate(compose(["system=from_file", "data.path=x.npz", "data.train_trajectories=2"]))

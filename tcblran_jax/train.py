@@ -60,9 +60,10 @@ class StepConfig:
 
 
 # The numbers a compiled chunk takes as arguments rather than constants, so that grid settings
-# differing only in them (BLRAN / tcBLRAN, clean / noisy, Table I weights) share one executable.
+# differing only in them (BLRAN / tcBLRAN, clean / noisy, pendulum / Duffing, Table I weights)
+# share one executable. (`gamma_stab` stays static: at 0 the penalty is not traced at all.)
 TRACED = ("lr", "lr_decay", "weight_decay", "grad_clip", "tc_start_epoch")
-TRACED_WEIGHTS = ("gamma_id", "gamma_fwd", "gamma_tc")
+TRACED_WEIGHTS = ("gamma_id", "gamma_fwd", "gamma_tc", "stab_radius", "u_bound")
 
 
 def hyperparameters(cfg: StepConfig) -> dict:

@@ -110,3 +110,23 @@ def test_ablation_chooses_on_validation_only(grid):
     results = json.loads((grid / "runs" / "pendulum_clean_tcblran" / "results.json").read_text())
     assert abs(paper["median"] - results["evaluation"]["summary"]["median"]) < 1e-9  # the same test set
     assert (grid / "ablation.md").exists()
+
+
+def test_data_seed_report_reads_the_grid(grid, tmp_path):
+    out = tmp_path / "seeds"
+    proc = cli("experiments.data_seeds", "--out", str(out), str(grid))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = json.loads((tmp_path / "seeds.json").read_text())["table"]
+    assert set(table) == {"pendulum/clean", "pendulum/20db"}
+    row = table["pendulum/20db"]["variants"]["tcblran"]["0"]
+    results = json.loads((grid / "runs" / "pendulum_20db_tcblran" / "results.json").read_text())
+    assert row["test"]["mean"] == results["evaluation"]["summary"]["mean"]
+    # the validation median, recomputed here from the run's own predictions on the validation split
+    spec, params, scaler, _ = experiment.load_run(str(grid / "runs" / "pendulum_20db_tcblran"))
+    val = experiment.build_dataset(config_lib.to_config(results["config"]), split="validation")
+    y_hat = eval_lib.predict(spec, params, scaler, val.eval_y[:, 0], val.eval_u)
+    errors, _ = eval_lib.trajectory_errors(y_hat, val.eval_y[None], val.state_basis)
+    kept = ~np.array([s["diverged"] for s in results["evaluation"]["per_seed"]])
+    np.testing.assert_allclose(row["validation"]["none"], np.median(errors[kept]), rtol=1e-6)
+    md = (tmp_path / "seeds.md").read_text()
+    assert "| pendulum/20db |" in md and "(1 data seed)" in md and "dmdc" in md

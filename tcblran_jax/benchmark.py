@@ -54,7 +54,7 @@ TARGETS = {  # the issue's targets on a 2-core CPU, float32
     "grid_s": 480.0,  # the full paper grid, wall
     "memory_mb": 2048.0,  # peak host RSS of the 20-seed VdP program
 }
-PARTS = ("real", "grid", "memory")  # what --skip may leave out
+PARTS = ("real", "grid", "memory", "cache")  # what --skip may leave out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -549,18 +549,22 @@ def grid_cell(system: str, noise: str, model: str, overrides) -> dict:
     evals = evaluate_timed(setting, stacked, np.zeros(cfg.train.seeds, bool))
     epochs = train_epochs(cfg, step_cfg.num_blocks)
     return {
-        "cell": setting.name, "key": shape_key(step_cfg), "seeds": cfg.train.seeds, "epochs": epochs,
+        "cell": setting.name, "key": shape_key(step_cfg), "compile_key": repr(train_lib.compile_key(step_cfg)),
+        "seeds": cfg.train.seeds, "epochs": epochs,
         "steps": epochs * step_cfg.num_blocks, "chunks": loop_counts(cfg.train, epochs)["chunks"],
         "data_s": data_s, **evals,
     }
 
 
-def project_cell(cell: dict, classes: dict) -> dict:
-    """A cell's projected wall: data + compiles + steps x step time + loop rest + eval + peers + results."""
+def project_cell(cell: dict, classes: dict, compiled: bool = False) -> dict:
+    """A cell's projected wall: data + compiles + steps x step time + loop rest + eval + peers + results.
+
+    `compiled`: an earlier cell of the process had the same `train.compile_key`, so no compile.
+    """
     c = classes.get(cell["key"])
     if c is None:
         return cell | {"class": None, "total_s": None}
-    parts = {"compile_s": c["compile_s"], "train_s": cell["steps"] * c["step_s"],
+    parts = {"compile_s": 0.0 if compiled else c["compile_s"], "train_s": cell["steps"] * c["step_s"],
              "loop_rest_s": cell["chunks"] * c["per_chunk_s"], "results_s": c["results_s"]}
     total = sum(parts.values()) + cell["data_s"] + cell["eval_s"] + cell["peers_s"]
     return cell | parts | {"class": c["setting"], "total_s": total}
@@ -576,12 +580,40 @@ def startup_seconds() -> float:
 def project_grid(classes: dict, overrides) -> dict:
     """The projected wall of the 12-cell paper grid, each cell's data, eval and peers measured."""
     jax.clear_caches()  # one fresh process runs the cells in this order
-    cells = [project_cell(grid_cell(*c, overrides), classes) for c in GRID]
+    cells, seen = [], set()
+    for c in GRID:
+        cell = grid_cell(*c, overrides)
+        cells.append(project_cell(cell, classes, compiled=cell["compile_key"] in seen))
+        seen.add(cell["compile_key"])
     startup = startup_seconds()
     missing = [c["cell"] for c in cells if c["total_s"] is None]
     total = startup + sum(c["total_s"] for c in cells if c["total_s"] is not None)
     return {"cells": cells, "classes": classes, "startup_s": startup, "total_s": total, "complete": not missing,
             "unprojected": missing, "models": sum(c["seeds"] for c in cells)}
+
+
+def cache_probe(overrides, epochs: int) -> dict:
+    """Compile seconds of `experiments.run` (pendulum) in two fresh processes sharing an empty
+    persistent compilation cache: cold, then warm (a rerun, a resumed run, another process)."""
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="tcblran-cache-") as tmp:
+        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(tmp, "cache"))
+        for label in ("cold", "warm"):
+            run_dir = os.path.join(tmp, label)
+            command = [sys.executable, "-m", "experiments.run", f"out_dir={run_dir}", f"train.epochs={epochs}",
+                       f"train.log_every={epochs}", *overrides]
+            subprocess.run(command, cwd=REPO, env=env, check=True, capture_output=True)
+            timing = json.loads(read_text(os.path.join(run_dir, experiment.TIMING)))
+            out[label] = {"compile_s": timing["compile_s"], "init_s": timing["init_s"]}
+    return out
+
+
+def cache_line(probe: dict) -> str:
+    """The cache probe as one line."""
+    c, w = probe["cold"], probe["warm"]
+    return (f"### persistent compilation cache (pendulum, `experiments.run` in fresh processes)\n\n"
+            f"train-step compile: cold {c['compile_s']:.2f} s, warm {w['compile_s']:.2f} s; "
+            f"parameter/optimiser init: cold {c['init_s']:.2f} s, warm {w['init_s']:.2f} s")
 
 
 def measure_grid(overrides) -> dict:
@@ -793,6 +825,8 @@ def format_report(results: dict) -> str:
         parts.append(measured_grid_line(results["grid_measured"]))
     if results.get("memory"):
         parts.append(memory_line(results["memory"]))
+    if results.get("cache"):
+        parts.append(cache_line(results["cache"]))
     note = f"overrides {results['overrides']} in effect: not the paper settings\n\n" if results["overrides"] else ""
     parts.append("### targets\n\n" + note + md_table(
         ["target", "limit", "value", "met", "note"],
@@ -889,6 +923,9 @@ def run(args: argparse.Namespace) -> dict:
     if "memory" not in skip:
         with stage(results, "memory", f"vdp, {plan.memory_seeds} seeds, in a subprocess"):
             results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, args.overrides)
+    if "cache" not in skip:
+        with stage(results, "cache", "step compile, cold and from the persistent cache, in subprocesses"):
+            results["cache"] = cache_probe(args.overrides, plan.chunk_epochs or 50)
     results["machine"] |= {"load_avg_end": list(os.getloadavg()), "peak_rss_mb": _rss_mb()}
     results["targets"] = check_targets(results)
     return results

@@ -185,17 +185,18 @@ def run_chunk(state, windows, first_epoch, hyper, *, cfg: StepConfig, num_epochs
         state, windows, first_epoch, hyper)
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
-def _init_params_seeds(init_keys, *, spec: model_lib.ModelSpec):
-    return jax.vmap(functools.partial(model_lib.init_params, spec))(init_keys)
-
-
 def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
     """Stacked training states: parameters, optimiser state, divergence flags, shuffle keys.
 
-    The parameter init compiles once per model shape (not per `StepConfig`).
+    One compiled program per `compile_key(cfg)` (the optimiser state's structure does not depend
+    on the traced values).
     """
-    params = _init_params_seeds(init_keys, spec=cfg.spec)
+    return _init_seeds(init_keys, shuffle_keys, cfg=compile_key(cfg))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
+    params = jax.vmap(functools.partial(model_lib.init_params, cfg.spec))(init_keys)
     num = init_keys.shape[0]
     return {
         "params": params,

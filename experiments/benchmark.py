@@ -2,14 +2,20 @@
 
 Step times (vmapped seeds vs a loop of single-seed programs), compile, data simulation, the real
 training loop, the projected (and with `--measure-grid` the measured) paper grid, and memory.
+Compile times are cold: the persistent compilation cache is off for this process and the
+subprocesses it starts, except the cache probe, which measures a warm compile on purpose.
 This file is intentionally kept short: all logic lives in `tcblran_jax.benchmark`.
 """
 
-import experiments  # noqa: F401  (host devices, before JAX starts)
+import os
 
-import sys
+os.environ["JAX_COMPILATION_CACHE_DIR"] = ""  # before `experiments` turns the cache on
 
-from tcblran_jax import benchmark
+import experiments  # noqa: E402,F401  (host devices, before JAX starts)
+
+import sys  # noqa: E402
+
+from tcblran_jax import benchmark  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(benchmark.main())

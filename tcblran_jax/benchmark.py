@@ -34,6 +34,7 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import experiment
+from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax import report
 from tcblran_jax import train as train_lib
@@ -241,27 +242,15 @@ def place(setting: Setting, host_state: dict, batching: str | None = None) -> Pl
     return Placed(state, windows, mesh, chunk_options(setting, mesh, batching))
 
 
-@contextlib.contextmanager
-def no_persistent_cache():
-    """Compile without reading or writing JAX's persistent compilation cache."""
-    before = jax.config.jax_enable_compilation_cache
-    jax.config.update("jax_enable_compilation_cache", False)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_compilation_cache", before)
-
-
 def compile_chunk(step_cfg: train_lib.StepConfig, placed: Placed, num_epochs: int):
-    """The compiled chunk of `num_epochs` epochs as `experiment.train` compiles it, cold (no
-    in-memory or persistent cache), with its lowering and compile wall times; called as
-    `chunk(state, windows, epoch)`."""
+    """The compiled chunk of `num_epochs` epochs as `experiment.train` compiles it, cold (the
+    in-memory caches cleared; `experiments.benchmark` switches the persistent cache off), with its
+    lowering and compile wall times; called as `chunk(state, windows, epoch)`."""
     jax.clear_caches()
     hyper = train_lib.hyperparameters(step_cfg)
-    with no_persistent_cache():
-        lowered, lower_s = timed(train_lib.run_chunk.lower, placed.state, placed.windows, jnp.int32(0), hyper,
-                                 cfg=train_lib.compile_key(step_cfg), num_epochs=num_epochs, **placed.options)
-        compiled, compile_s = timed(lowered.compile)
+    lowered, lower_s = timed(train_lib.run_chunk.lower, placed.state, placed.windows, jnp.int32(0), hyper,
+                             cfg=train_lib.compile_key(step_cfg), num_epochs=num_epochs, **placed.options)
+    compiled, compile_s = timed(lowered.compile)
     chunk = lambda state, windows, epoch: compiled(state, windows, epoch, hyper)
     return chunk, {"lower_s": lower_s, "xla_s": compile_s, "compile_s": lower_s + compile_s}
 
@@ -345,6 +334,17 @@ def measure_seeds(setting: Setting, host_state: dict, single, plan: Plan, batchi
     }
 
 
+def step_gflop(setting: Setting) -> float:
+    """GFLOP of one single-seed step's loss and gradient, from XLA's cost analysis (the short
+    latent scan's body is counted once: an undercount of well under 1 %)."""
+    cfg = setting.step_cfg
+    params = model_lib.init_params(cfg.spec, jax.random.key(0))
+    batch = {k: v[: cfg.batch_size] for k, v in train_lib.windows_to_device(setting.windows, cfg.weights.horizon).items()}
+    grad = jax.jit(jax.value_and_grad(lambda p: losses_lib.total_loss(cfg.spec, p, batch, cfg.weights)[0]))
+    cost = grad.lower(params).compile().cost_analysis()
+    return float((cost[0] if isinstance(cost, list) else cost)["flops"]) / 1e9
+
+
 def measure_steps(setting: Setting, plan: Plan) -> dict:
     """Stacked-seed and single-seed-loop step times for every seed count and batching of `plan`."""
     num_epochs, steps_per_call, _ = chunk_shape(setting, plan)
@@ -354,7 +354,7 @@ def measure_steps(setting: Setting, plan: Plan) -> dict:
             for b in plan.batchings for s in plan.seeds]
     return {
         "epochs_per_call": num_epochs, "steps_per_call": steps_per_call, "steps_per_epoch": setting.step_cfg.num_blocks,
-        "single_compile": single_compile, "rows": rows,
+        "single_compile": single_compile, "rows": rows, "step_gflop": step_gflop(setting),
     }
 
 
@@ -743,14 +743,17 @@ def md_table(header: list[str], rows: list[list]) -> str:
 
 def steps_table(name: str, steps: dict) -> str:
     """Step times of one setting: S seeds in one program vs a loop of S single-seed programs."""
+    gflop = steps.get("step_gflop")
     head = (f"### {name}: {steps['steps_per_epoch']} step(s)/epoch, {steps['epochs_per_call']} epochs/call, "
-            f"single-seed compile {steps['single_compile']['compile_s']:.2f} s")
+            f"single-seed compile {steps['single_compile']['compile_s']:.2f} s"
+            + (f", {1e3 * gflop:.0f} MFLOP per seed-step (loss and gradient)" if gflop else ""))
     rows = [[r["seeds"], r["batching"], r["devices"], r["vmapped"]["median_ms"], r["vmapped"]["min_ms"],
-             r["loop"]["median_ms"], r["ratio"], r["per_seed_ms"], r["vmapped"]["compile_s"], r["vmapped"]["steps"],
-             r["cpu"]["other_load"]] for r in steps["rows"]]
+             r["loop"]["median_ms"], r["ratio"], r["per_seed_ms"],
+             gflop * r["seeds"] / (r["vmapped"]["median_ms"] / 1e3) if gflop else None,
+             r["vmapped"]["compile_s"], r["vmapped"]["steps"], r["cpu"]["other_load"]] for r in steps["rows"]]
     return head + "\n\n" + md_table(
         ["S", "batching", "devices", "S seeds ms/step (median)", "min", "S x single loop ms/step", "ratio",
-         "ms/seed-step", "compile s", "timed steps", "other processes (cores)"], rows)
+         "ms/seed-step", "GFLOP/s", "compile s", "timed steps", "other processes (cores)"], rows)
 
 
 def real_table(real: dict) -> str:

@@ -45,3 +45,16 @@ def test_tables_aggregate_over_the_data_seeds():
     assert f"0.3 [0.1, 0.5] / {np.mean([0.25, 0.35, 0.15]):.3g} (±0.02), 1 div., 2 inf" in test
     assert "| vdp/clean | 2 [1, 3] (2 data seeds) |" in data_seeds.peers_table(table)
     assert "blran 10 s, tcblran 30 s" in data_seeds.train_time_line(table)
+
+
+def test_the_beyond_command_reports_every_grid_it_trains():
+    from experiments import beyond
+
+    steps = beyond.commands()
+    trained = {s[s.index("--out") + 1] for s in steps if s[0] == "experiments.reproduce" and "--out" in s}
+    report = steps[-1]
+    assert report[0] == "experiments.data_seeds"
+    grids = set(report[report.index("results/data_seeds") + 1 :])
+    # every grid over data seeds (not the option_stab / steps2400 grids of seed 0) is in the report
+    assert {g for g in trained if "data_seed" in g or "traj" in g} | {"results/tcblran_plus"} <= grids
+    assert "results" in grids and any("data.seed=2" in s for s in steps)

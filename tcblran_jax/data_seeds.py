@@ -83,11 +83,13 @@ def summarize(runs: dict, *, log=print) -> dict:
         entry = table.setdefault(f"{system}/{noise}", {"variants": {}, "peers": {}})
         rows = {}
         for seed, r in sorted(by_seed.items()):
+            peers = {peer: {k: p["summary"][k] for k in ("mean", "median", "nonfinite")}
+                     for peer, p in r.get("peers", {}).items()}
             rows[seed] = {"validation": validation_scores(r["run_dir"]), "test": _test_row(r),
-                          "train_s": _train_seconds(r["run_dir"])}
-            if "+traj" not in name:  # the peers of the paper's data (one trajectory)
-                for peer, p in r.get("peers", {}).items():
-                    entry["peers"].setdefault(peer, {})[seed] = {k: p["summary"][k] for k in ("mean", "median", "nonfinite")}
+                          "train_s": _train_seconds(r["run_dir"]), "peers": peers}
+            if "+traj" not in name:  # the table's peers: those of the paper's data (one trajectory)
+                for peer, p in peers.items():
+                    entry["peers"].setdefault(peer, {})[seed] = p
             log(f"{system}/{noise}/{name} data seed {seed}: validation {rows[seed]['validation']}")
         entry["variants"][name] = {str(s): row for s, row in rows.items()}
     return table

@@ -132,9 +132,9 @@ def _proc_stat_busy_s() -> float | None:
 
 
 def _own_cpu_s() -> float:
-    """CPU seconds (user + system, all threads) this process has used."""
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
+    """CPU seconds (user + system, all threads) this process and its finished subprocesses have used."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 @contextlib.contextmanager
@@ -251,7 +251,10 @@ def compile_chunk(step_cfg: train_lib.StepConfig, placed: Placed, num_epochs: in
     lowered, lower_s = timed(train_lib.run_chunk.lower, placed.state, placed.windows, jnp.int32(0), hyper,
                              cfg=train_lib.compile_key(step_cfg), num_epochs=num_epochs, **placed.options)
     compiled, compile_s = timed(lowered.compile)
-    chunk = lambda state, windows, epoch: compiled(state, windows, epoch, hyper)
+    def chunk(state, windows, epoch):
+        return compiled(state, windows, epoch, hyper)
+
+    chunk.compiled = compiled  # for its memory analysis
     return chunk, {"lower_s": lower_s, "xla_s": compile_s, "compile_s": lower_s + compile_s}
 
 
@@ -671,7 +674,7 @@ def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -
     state = placed.state
     for i in range(2):
         state, _ = call_chunk(compiled, state, placed.windows, i * num_epochs)
-    analysis = compiled.memory_analysis()
+    analysis = compiled.compiled.memory_analysis()
     sizes = {k: getattr(analysis, k) / 2**20 for k in ("argument_size_in_bytes", "output_size_in_bytes",
                                                         "temp_size_in_bytes", "generated_code_size_in_bytes")
              if analysis is not None and hasattr(analysis, k)}

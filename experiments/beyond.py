@@ -5,7 +5,7 @@
 Runs, in order, the grids and reports below (each `experiments.reproduce` reuses finished runs,
 so a rerun only re-evaluates them): the paper's grid, the evaluation-time ablation on validation
 data, the retrained option grids and their comparison, the recommended `tcblran_plus`, the grids
-for data seeds 1 and 2, the several-trajectory options for data seeds 0-2, and the report over
+for data seeds 1 and 2 with their ablations, the several-trajectory options for data seeds 0-2, and the report over
 data seeds (`results/data_seeds.md`).
 """
 
@@ -36,6 +36,7 @@ def commands() -> list[list[str]]:
     for s in DATA_SEEDS[1:]:
         steps.append([*reproduce, "--out", f"results/data_seed{s}", "--models", "blran,tcblran,tcblran_plus",
                       f"data.seed={s}"])
+        steps.append([*ablate, "--out", f"results/data_seed{s}"])
         grids.append(f"results/data_seed{s}")
     for n, systems in ((4, "pendulum,duffing"), (2, "vdp")):
         for s in DATA_SEEDS:

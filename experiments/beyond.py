@@ -5,8 +5,9 @@
 Runs, in order, the grids and reports below (each `experiments.reproduce` reuses finished runs,
 so a rerun only re-evaluates them): the paper's grid, the evaluation-time ablation on validation
 data, the retrained option grids and their comparison, the recommended `tcblran_plus`, the grids
-for data seeds 1 and 2 with their ablations, the several-trajectory options for data seeds 0-2, and the report over
-data seeds (`results/data_seeds.md`).
+for data seeds 1 and 2 with their ablations, the 4x-steps option for data seeds 1 and 2, the
+several-trajectory options for data seeds 0-2, and the report over data seeds
+(`results/data_seeds.md`).
 """
 
 import argparse
@@ -32,12 +33,17 @@ def commands() -> list[list[str]]:
         [*ablate, "--compare", "steps2400=results/option_steps2400", "stab=results/option_stab"],
         [*reproduce, "--out", "results/tcblran_plus", *PLUS],
     ]
-    grids = ["results", "results/tcblran_plus"]
+    grids = ["results", "results/tcblran_plus", "results/option_steps2400"]
     for s in DATA_SEEDS[1:]:
         steps.append([*reproduce, "--out", f"results/data_seed{s}", "--models", "blran,tcblran,tcblran_plus",
                       f"data.seed={s}"])
         steps.append([*ablate, "--out", f"results/data_seed{s}"])
         grids.append(f"results/data_seed{s}")
+    for s in DATA_SEEDS[1:]:  # 4x the paper's steps where an epoch is one step (a VdP epoch is four)
+        out = f"results/option_steps2400/seed{s}"
+        steps.append([*reproduce, "--out", out, "--systems", "pendulum,duffing", "--models", "tcblran",
+                      "train.steps=2400", f"data.seed={s}"])
+        grids.append(out)
     for n, systems in ((4, "pendulum,duffing"), (2, "vdp")):
         for s in DATA_SEEDS:
             out = f"results/option_traj{n}/seed{s}"

@@ -1,8 +1,8 @@
 """Grids over several data seeds: validation scores that choose, test scores reported once.
 
 Every finished run under the given grid folders (each holding `runs/*/results.json`) is grouped
-by setting, variant and data seed; the variant is the model name plus any data option
-(`tcblran_plus+traj4`: four training trajectories). Per setting and variant:
+by setting, variant and data seed; the variant is the model name plus any data or length option
+(`tcblran_plus+traj4`: four training trajectories; `tcblran+steps2400`: 2400 optimiser steps). Per setting and variant:
 
 - validation (the split that chooses): the median error of the paper's rollout over seeds x ICs,
   and of the seed-median ensemble, per data seed;
@@ -29,10 +29,10 @@ PAPER_VARIANTS = ("blran", "tcblran")
 
 
 def variant(results: dict) -> str:
-    """The model name, plus `+trajN` for N training trajectories."""
+    """The model name, plus `+trajN` for N training trajectories and `+stepsK` for `train.steps=K`."""
     c = results["config"]
-    n = c["data"].get("train_trajectories", 1)
-    return c["model"]["name"] + ("" if n == 1 else f"+traj{n}")
+    n, steps = c["data"].get("train_trajectories", 1), c["train"].get("steps")
+    return c["model"]["name"] + ("" if n == 1 else f"+traj{n}") + ("" if steps is None else f"+steps{steps}")
 
 
 def collect(grid_dirs) -> dict:

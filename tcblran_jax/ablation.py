@@ -18,9 +18,15 @@ REENCODE = (0, 1, 2, 5, 10, 25)
 ENSEMBLES = ("none", "mean", "median")
 
 
-def _predict(spec, params, dataset, reencode_every: int) -> np.ndarray:
+def predict_split(spec, params, dataset, reencode_every: int) -> np.ndarray:
+    """The seeds' predictions `(S, N, K+1, n)` of a dataset's evaluation trajectories."""
     return eval_lib.predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u,
                             reencode_every=reencode_every)
+
+
+def diverged_seeds(results: dict) -> np.ndarray:
+    """`(S,)` flags of the seeds a run's training marked diverged."""
+    return np.array([s["diverged"] for s in results["evaluation"]["per_seed"]])
 
 
 def option_errors(y_hat_S: np.ndarray, diverged, dataset, how: str) -> np.ndarray:
@@ -46,11 +52,11 @@ def ablate_run(run_dir: str) -> dict:
     """Validation scores of every option for one run, the chosen option, and its test score."""
     spec, params, _, results = experiment.load_run(run_dir)
     cfg = config_lib.to_config(results["config"])
-    diverged = np.array([s["diverged"] for s in results["evaluation"]["per_seed"]])
+    diverged = diverged_seeds(results)
     validation = experiment.build_dataset(cfg, split="validation")
     options = {}
     for r in REENCODE:
-        y_hat = _predict(spec, params, validation, r)  # one rollout per r serves every ensemble choice
+        y_hat = predict_split(spec, params, validation, r)  # one rollout per r serves every ensemble choice
         for how in ENSEMBLES:
             options[f"r={r or 'inf'},{how}"] = {"reencode_every": r, "ensemble": how,
                                                 "validation": _score(option_errors(y_hat, diverged, validation, how))}
@@ -63,9 +69,9 @@ def ablate_run(run_dir: str) -> dict:
         "options": options,
         "chosen": chosen,
         "test": {
-            "chosen": _score(option_errors(_predict(spec, params, test, pick["reencode_every"]), diverged, test,
+            "chosen": _score(option_errors(predict_split(spec, params, test, pick["reencode_every"]), diverged, test,
                                            pick["ensemble"])),
-            "paper": _score(option_errors(_predict(spec, params, test, 0), diverged, test, "none")),
+            "paper": _score(option_errors(predict_split(spec, params, test, 0), diverged, test, "none")),
         },
         "paper_option": paper,
     }

@@ -32,13 +32,18 @@ def noise_variance(y_clean: np.ndarray, snr_db: float) -> float:
     return float(np.mean(np.square(y_clean)) / 10.0 ** (snr_db / 10.0))
 
 
+def gaussian_noise(key: jax.Array, shape, variance: float) -> np.ndarray:
+    """I.i.d. float64 Gaussian noise of `variance`."""
+    with jax.enable_x64(True):
+        e = np.asarray(jax.random.normal(key, shape, dtype=jnp.float64))
+    return np.sqrt(variance) * e
+
+
 def add_noise(key: jax.Array, y_clean: np.ndarray, snr_db: float | None) -> np.ndarray:
     """Additive i.i.d. Gaussian noise at `snr_db` on every channel; `None` means clean."""
     if snr_db is None:
         return np.array(y_clean, dtype=np.float64)
-    with jax.enable_x64(True):
-        e = np.asarray(jax.random.normal(key, y_clean.shape, dtype=jnp.float64))
-    return y_clean + np.sqrt(noise_variance(y_clean, snr_db)) * e
+    return y_clean + gaussian_noise(key, y_clean.shape, noise_variance(y_clean, snr_db))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,9 +199,8 @@ def _extra_trajectory(system, key, x_first, q, *, n_train, dt, u_max, hold, vari
     low, high = x_first.min(axis=0), x_first.max(axis=0)
     with jax.enable_x64(True):
         x0 = low + (high - low) * np.asarray(jax.random.uniform(k_x0, low.shape, dtype=jnp.float64))
-        e = np.asarray(jax.random.normal(k_noise, (n_train, q.shape[0]), dtype=jnp.float64))
     u = np.asarray(systems_lib.random_control(k_u, n_train - 1, system.input_dim, u_max=u_max, hold=hold), np.float64)
-    y = systems_lib.simulate(system, x0, u, dt) @ q.T + np.sqrt(variance) * e
+    y = systems_lib.simulate(system, x0, u, dt) @ q.T + gaussian_noise(k_noise, (n_train, q.shape[0]), variance)
     return y, u
 
 

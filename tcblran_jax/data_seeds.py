@@ -13,7 +13,6 @@ by setting, variant and data seed; the variant is the model name plus any data o
 
 from __future__ import annotations
 
-import glob
 import json
 import os
 
@@ -21,7 +20,6 @@ import numpy as np
 
 from tcblran_jax import ablation
 from tcblran_jax import config as config_lib
-from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import experiment
 from tcblran_jax import report
 
@@ -39,15 +37,13 @@ def collect(grid_dirs) -> dict:
     """`{(system, noise, variant): {data_seed: results}}`; one run per key and data seed."""
     runs: dict = {}
     for grid in grid_dirs:
-        for path in sorted(glob.glob(os.path.join(grid, "runs", "*", "results.json"))):
-            with open(path) as f:
-                r = json.load(f)
+        for r in report.read_runs(os.path.join(grid, "runs")):
             c = r["config"]
             key, seed = (c["system"]["name"], c["noise"]["name"], variant(r)), int(c["data"]["seed"])
             if seed in runs.get(key, {}):
                 raise ValueError(f"two runs of {'/'.join(key)} with data seed {seed}: "
-                                 f"{runs[key][seed]['run_dir']} and {os.path.dirname(path)}")
-            runs.setdefault(key, {})[seed] = r | {"run_dir": os.path.dirname(path)}
+                                 f"{runs[key][seed]['run_dir']} and {r['run_dir']}")
+            runs.setdefault(key, {})[seed] = r
     return runs
 
 
@@ -55,17 +51,10 @@ def validation_scores(run_dir: str) -> dict:
     """Validation medians of the paper rollout per seed (`none`) and of the seed-median ensemble."""
     spec, params, _, results = experiment.load_run(run_dir)
     cfg = config_lib.to_config(results["config"])
-    diverged = np.array([s["diverged"] for s in results["evaluation"]["per_seed"]])
+    diverged = ablation.diverged_seeds(results)
     val = experiment.build_dataset(cfg, split="validation")
-    y_hat = eval_lib.predict(spec, params, val.scaler, val.eval_y[:, 0], val.eval_u)
+    y_hat = ablation.predict_split(spec, params, val, reencode_every=0)
     return {how: float(np.median(ablation.option_errors(y_hat, diverged, val, how))) for how in ("none", "median")}
-
-
-def _test_row(r: dict) -> dict:
-    ev = r["evaluation"]
-    head = ev.get("headline", ev["summary"])
-    return {"mean": head["mean"], "median": head["median"], "seed_mean_std": ev["seed_means"]["std"],
-            "diverged_seeds": ev["num_diverged_seeds"], "nonfinite": head["nonfinite"]}
 
 
 def _train_seconds(run_dir: str) -> float | None:
@@ -85,7 +74,7 @@ def summarize(runs: dict, *, log=print) -> dict:
         for seed, r in sorted(by_seed.items()):
             peers = {peer: {k: p["summary"][k] for k in ("mean", "median", "nonfinite")}
                      for peer, p in r.get("peers", {}).items()}
-            rows[seed] = {"validation": validation_scores(r["run_dir"]), "test": _test_row(r),
+            rows[seed] = {"validation": validation_scores(r["run_dir"]), "test": report.model_row(r),
                           "train_s": _train_seconds(r["run_dir"]), "peers": peers}
             if "+traj" not in name:  # the table's peers: those of the paper's data (one trajectory)
                 for peer, p in peers.items():
@@ -104,11 +93,6 @@ def _fmt(agg) -> str:
     return "-" if agg is None else f"{agg[0]:.3g} [{agg[1]:.3g}, {agg[2]:.3g}]"
 
 
-def _order(table: dict) -> list[str]:
-    rank = lambda k: (report._index(report.SYSTEMS, k.split("/")[0]), report._index(report.NOISES, k.split("/")[1]))
-    return sorted(table, key=rank)
-
-
 def _seeds(rows: dict) -> str:
     return "" if len(rows) == 3 else f" ({len(rows)} data seed{'s' if len(rows) != 1 else ''})"
 
@@ -117,7 +101,7 @@ def validation_table(table: dict) -> str:
     """Validation medians: per seed, mean [min, max] over data seeds / seed-median ensemble, mean."""
     names = sorted({n for e in table.values() for n in e["variants"]}, key=lambda n: (n not in PAPER_VARIANTS, n))
     lines = ["| setting | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for key in _order(table):
+    for key in report.sorted_settings(table):
         cells = []
         for n in names:
             rows = table[key]["variants"].get(n)
@@ -135,7 +119,7 @@ def test_table(table: dict, variants=("blran", "tcblran", "tcblran_plus")) -> st
     """Test headline errors: mean [min, max] over data seeds / mean of the medians, (± std of the
     model-seed means), diverged seeds and non-finite rollouts summed over data seeds."""
     lines = ["| setting | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
-    for key in _order(table):
+    for key in report.sorted_settings(table):
         cells = []
         for n in variants:
             rows = table[key]["variants"].get(n, {})
@@ -155,7 +139,7 @@ def peers_table(table: dict) -> str:
     """Test errors of the classical peers of the paper's data: mean [min, max] over data seeds."""
     peers = sorted({p for e in table.values() for p in e["peers"]})
     lines = ["| setting | " + " | ".join(peers) + " |", "|---|" + "---|" * len(peers)]
-    for key in _order(table):
+    for key in report.sorted_settings(table):
         cells = []
         for p in peers:
             rows = table[key]["peers"].get(p, {})

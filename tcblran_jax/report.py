@@ -17,15 +17,19 @@ MODELS = ("blran", "tcblran", "tcblran_plus")  # table order
 PAPER_MODELS = ("blran", "tcblran")
 
 
-def load_runs(runs_dir: str) -> dict:
-    """`{(system, noise, model): results}` for every finished run under `runs_dir`."""
-    runs = {}
+def read_runs(runs_dir: str) -> list[dict]:
+    """The `results.json` of every finished run under `runs_dir`, each with its `run_dir`."""
+    runs = []
     for path in sorted(glob.glob(os.path.join(runs_dir, "*", "results.json"))):
         with open(path) as f:
-            r = json.load(f)
-        c = r["config"]
-        runs[(c["system"]["name"], c["noise"]["name"], c["model"]["name"])] = r | {"run_dir": os.path.dirname(path)}
+            runs.append(json.load(f) | {"run_dir": os.path.dirname(path)})
     return runs
+
+
+def load_runs(runs_dir: str) -> dict:
+    """`{(system, noise, model): results}` for every finished run under `runs_dir`."""
+    return {(r["config"]["system"]["name"], r["config"]["noise"]["name"], r["config"]["model"]["name"]): r
+            for r in read_runs(runs_dir)}
 
 
 def _errors(results: dict) -> np.ndarray:
@@ -34,7 +38,8 @@ def _errors(results: dict) -> np.ndarray:
                      if not s["diverged"] for v in s["per_ic"]], np.float64)
 
 
-def _row(results: dict) -> dict:
+def model_row(results: dict) -> dict:
+    """A run's headline test errors, std of the seed means, diverged seeds and non-finite rollouts."""
     ev = results["evaluation"]
     head = ev.get("headline", ev["summary"])
     return {
@@ -51,7 +56,7 @@ def summarize_runs(runs: dict) -> dict:
         if "evaluation" not in r:
             continue
         entry = table.setdefault(f"{system}/{noise}", {"system": system, "noise": noise, "models": {}, "peers": {}})
-        entry["models"][model] = _row(r)
+        entry["models"][model] = model_row(r)
         for name, p in r.get("peers", {}).items():
             entry["peers"][name] = {"mean": p["summary"]["mean"], "median": p["summary"]["median"]}
     return table
@@ -59,6 +64,12 @@ def summarize_runs(runs: dict) -> dict:
 
 def _index(options: tuple, value: str) -> int:
     return options.index(value) if value in options else len(options)
+
+
+def sorted_settings(keys) -> list[str]:
+    """`system/noise` keys in the paper's order (systems, then noise levels; unknown ones last)."""
+    rank = lambda k: (_index(SYSTEMS, k.split("/")[0]), _index(NOISES, k.split("/")[1]), k)
+    return sorted(keys, key=rank)
 
 
 def _fmt(v) -> str:
@@ -71,8 +82,7 @@ def markdown_table(table: dict) -> str:
     models = [m for m in MODELS if any(m in e["models"] for e in table.values())]
     head = ["setting"] + models + peers
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    order = lambda k: (_index(SYSTEMS, table[k]["system"]), _index(NOISES, table[k]["noise"]), k)
-    for key in sorted(table, key=order):
+    for key in sorted_settings(table):
         e = table[key]
         cells = [key]
         for m in models:

@@ -1,0 +1,124 @@
+"""The benchmark's results as markdown tables (a pure function of `tcblran_jax.benchmark.run`'s dict)."""
+
+from __future__ import annotations
+
+
+def _f(v, digits: int = 2) -> str:
+    """A table cell: None as '-', booleans as yes/no, floats rounded."""
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def md_table(header: list[str], rows: list[list]) -> str:
+    """A markdown table; numbers formatted with two decimals, None as '-'."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(_f(c) for c in r) + " |" for r in rows])
+
+
+def steps_table(name: str, steps: dict) -> str:
+    """Step times of one setting: S seeds in one program vs a loop of S single-seed programs."""
+    gflop = steps.get("step_gflop")
+    head = (f"### {name}: {steps['steps_per_epoch']} step(s)/epoch, {steps['epochs_per_call']} epochs/call, "
+            f"single-seed compile {steps['single_compile']['compile_s']:.2f} s"
+            + (f", {1e3 * gflop:.0f} MFLOP per seed-step (loss and gradient)" if gflop else ""))
+    rows = [[r["seeds"], r["batching"], r["devices"], r["vmapped"]["median_ms"], r["vmapped"]["min_ms"],
+             r["loop"]["median_ms"], r["ratio"], r["per_seed_ms"],
+             gflop * r["seeds"] / (r["vmapped"]["median_ms"] / 1e3) if gflop else None,
+             r["vmapped"]["compile_s"], r["vmapped"]["steps"], r["cpu"]["other_load"]] for r in steps["rows"]]
+    return head + "\n\n" + md_table(
+        ["S", "batching", "devices", "S seeds ms/step (median)", "min", "S x single loop ms/step", "ratio",
+         "ms/seed-step", "GFLOP/s", "compile s", "timed steps", "other processes (cores)"], rows)
+
+
+def real_table(real: dict) -> str:
+    """The real training loop per setting."""
+    rows = [[n, r["seeds"], r["epochs"], r["steps"], r["wall_s"], r["compile_s"], r["train_s"], r["other_compile_s"],
+             r["rest_s"], r["checkpoints"], r["checkpoint_save_s"], r["train_ms_per_step"], r["all_in_ms_per_step"],
+             r["loop_ms_per_step"], r["data_s"], r["eval_s"], r["peers_s"], r["results_s"], r["full_epoch_s"] * 1e3,
+             r["full_all_in_ms_per_step"], r["full_run_s"], r["full_run_extrapolated"]] for n, r in real.items()]
+    return ("### real training loop (`experiment.train_and_evaluate`, its `experiment.train` call timed)\n\n"
+            "train wall = step compile + train + other compiles (state init, transfers) + rest (checkpoints, "
+            "metrics, logging); all-in ms/step = (train wall - step compile) / steps; no-compile ms/step = "
+            "(train + rest) / steps; results = result files and figures; a shorter run is extrapolated to the "
+            "full one (compiles, data, evaluation and results once, the rest scaled)\n\n" + md_table(
+                ["setting", "S", "epochs", "steps", "train wall s", "step compile s", "train s", "other compiles s",
+                 "rest s", "ckpts", "s/ckpt", "train ms/step", "all-in ms/step", "no-compile ms/step", "data s",
+                 "eval s", "peers s", "results s", "full run: ms/epoch incl. eval", "all-in ms/step", "wall s",
+                 "extrapolated"], rows))
+
+
+def measured_grid_line(measured: dict) -> str:
+    """The measured `experiments.reproduce` run in one line."""
+    return (f"measured `experiments.reproduce`: {measured['wall_s']:.1f} s = {measured['wall_s'] / 60:.2f} min, "
+            f"{measured['runs']} runs, exit {measured['returncode']}; its runs' timing.json sums: "
+            + ", ".join(f"{k} {v:.1f}" for k, v in measured["sums"].items())
+            + f"; the rest (state init compiles, checkpoints, startup, figures, report) {measured['other_s']:.1f} s")
+
+
+def grid_table(grid: dict) -> str:
+    """The projected grid per cell."""
+    rows = [[c["cell"], c["class"], c["steps"], c["data_s"], c.get("compile_s"), c.get("train_s"),
+             c.get("loop_rest_s"), c["eval_s"], c["peers_s"], c.get("results_s"), c["total_s"]] for c in grid["cells"]]
+    text = "### paper grid, projected\n\n" + md_table(
+        ["cell", "step class", "steps", "data s", "compiles s", "train s", "loop rest s", "eval s", "peers s",
+         "results s", "total s"], rows)
+    text += (f"\n\nprojected: {grid['total_s']:.1f} s = {grid['total_s'] / 60:.2f} min for {grid['models']} models"
+             f" (startup {grid['startup_s']:.1f} s; the final report and its figures not included)")
+    if not grid["complete"]:
+        text += f"; INCOMPLETE, no step class for {', '.join(grid['unprojected'])}"
+    return text
+
+
+def memory_line(mem: dict) -> str:
+    """The memory probe in one line."""
+    if "error" in mem:
+        return f"### memory\n\n{mem['setting']} {mem['seeds']} seeds: failed: {mem['error']}"
+    return (f"### memory\n\n{mem['setting']} {mem['seeds']} seeds ({mem['batching']}, {mem['devices']} devices): "
+            f"peak RSS of the process {mem['peak_rss_mb']:.0f} MB (data build {mem['peak_rss_data_mb']:.0f} MB); "
+            f"from after the data ({mem['rss_after_data_mb']:.0f} MB), compiling and running the program: "
+            f"{_f(mem['peak_rss_program_mb'], 0)} MB; XLA buffers "
+            + ", ".join(f"{k.replace('_size_in_bytes', '')} {v:.1f} MB" for k, v in mem["xla_mb"].items()))
+
+
+def format_report(results: dict) -> str:
+    """The whole benchmark as markdown: machine, step times, real loop, data, grid, memory, targets."""
+    m = results["machine"]
+    parts = [f"## benchmark ({'quick' if results['quick'] else 'full'})",
+             f"machine: {m['cpu']}, {m['cores']} cores, backend {m['backend']} x{m['device_count']} "
+             f"({m['device_kind']}), jax {m['jax']}, jaxlib {m['jaxlib']}, flax {m['flax']}, optax {m['optax']}; "
+             f"XLA_FLAGS={m['xla_flags']!r}; load avg {m['load_avg_start'][0]:.2f} -> {m['load_avg_end'][0]:.2f}"]
+    busy = [f"{n} {c['other_load']:.2f}" for n, c in results["bench"].items() if (c["other_load"] or 0) > 0.1]
+    if busy:
+        parts.append("NOISY MACHINE: other processes kept cores busy (average cores) during " + ", ".join(busy))
+    parts += [steps_table(n, s) for n, s in results["steps"].items()]
+    if results["real"]:
+        parts.append(real_table(results["real"]))
+    parts.append("### dataset simulation (`build_dataset`)\n\n" + md_table(
+        ["setting", "first call s", "second call s"],
+        [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
+    if results.get("grid"):
+        parts.append(grid_table(results["grid"]))
+    if results.get("grid_measured"):
+        parts.append(measured_grid_line(results["grid_measured"]))
+    if results.get("memory"):
+        parts.append(memory_line(results["memory"]))
+    if results.get("cache"):
+        parts.append(cache_line(results["cache"]))
+    note = f"overrides {results['overrides']} in effect: not the paper settings\n\n" if results["overrides"] else ""
+    parts.append("### targets\n\n" + note + md_table(
+        ["target", "limit", "value", "met", "note"],
+        [[t["target"], t["limit"], t["value"], t["met"], t["note"]] for t in results["targets"]]))
+    return "\n\n".join(parts)
+
+
+def cache_line(probe: dict) -> str:
+    """The cache probe as one line."""
+    c, w = probe["cold"], probe["warm"]
+    return (f"### persistent compilation cache (pendulum, `experiments.run` in fresh processes)\n\n"
+            f"train-step compile: cold {c['compile_s']:.2f} s, warm {w['compile_s']:.2f} s; "
+            f"parameter/optimiser init: cold {c['init_s']:.2f} s, warm {w['init_s']:.2f} s")

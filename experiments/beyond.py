@@ -5,8 +5,9 @@
 Runs, in order, the grids and reports below (each `experiments.reproduce` reuses finished runs,
 so a rerun only re-evaluates them): the paper's grid, the evaluation-time ablation on validation
 data, the retrained option grids and their comparison, the recommended `tcblran_plus`, the grids
-for data seeds 1 and 2 with their ablations, the 4x-steps option for data seeds 1 and 2, the
-several-trajectory options for data seeds 0-2, and the report over data seeds
+for data seeds 1 and 2 with their ablations, the 4x-steps option for data seeds 1 and 2 (and for
+VdP, whose paper length is 2400 steps, data seeds 0-2), the consistency term switched on at epoch
+50 and the several-trajectory options for data seeds 0-2, and the report over data seeds
 (`results/data_seeds.md`).
 """
 
@@ -43,6 +44,15 @@ def commands() -> list[list[str]]:
         out = f"results/option_steps2400/seed{s}"
         steps.append([*reproduce, "--out", out, "--systems", "pendulum,duffing", "--models", "tcblran",
                       "train.steps=2400", f"data.seed={s}"])
+        grids.append(out)
+    for s in DATA_SEEDS:
+        out = f"results/option_steps9600/seed{s}"
+        steps.append([*reproduce, "--out", out, "--systems", "vdp", "--models", "tcblran", "train.steps=9600",
+                      f"data.seed={s}"])
+        grids.append(out)
+    for s in DATA_SEEDS:  # the consistency term from epoch 50, as in the authors' earlier code
+        out = f"results/option_tc50/seed{s}"
+        steps.append([*reproduce, "--out", out, "--models", "tcblran", "model.tc_start_epoch=50", f"data.seed={s}"])
         grids.append(out)
     for n, systems in ((4, "pendulum,duffing"), (2, "vdp")):
         for s in DATA_SEEDS:

@@ -1,8 +1,10 @@
 """Grids over several data seeds: validation scores that choose, test scores reported once.
 
 Every finished run under the given grid folders (each holding `runs/*/results.json`) is grouped
-by setting, variant and data seed; the variant is the model name plus any data or length option
-(`tcblran_plus+traj4`: four training trajectories; `tcblran+steps2400`: 2400 optimiser steps). Per setting and variant:
+by setting, variant and data seed; the variant is the model name plus any data, length or training
+option (`tcblran_plus+traj4`: four training trajectories; `tcblran+steps2400`: 2400 optimiser steps;
+`tcblran+tc50`: consistency term from epoch 50; `tcblran+expm`: exact latent step). Per setting and
+variant:
 
 - validation (the split that chooses): the median error of the paper's rollout over seeds x ICs,
   and of the seed-median ensemble, per data seed;
@@ -13,7 +15,6 @@ by setting, variant and data seed; the variant is the model name plus any data o
 
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
@@ -27,10 +28,13 @@ PAPER_VARIANTS = ("blran", "tcblran")
 
 
 def variant(results: dict) -> str:
-    """The model name, plus `+trajN` for N training trajectories and `+stepsK` for `train.steps=K`."""
-    c = results["config"]
+    """The model name, plus `+trajN` for N training trajectories, `+stepsK` for `train.steps=K`,
+    `+tcE` for `model.tc_start_epoch=E` and `+expm` for the exact latent step."""
+    c, m = results["config"], results["config"]["model"]
     n, steps = c["data"].get("train_trajectories", 1), c["train"].get("steps")
-    return c["model"]["name"] + ("" if n == 1 else f"+traj{n}") + ("" if steps is None else f"+steps{steps}")
+    tc_start, step = m.get("tc_start_epoch", 0), m.get("discretization", "euler")
+    return (m["name"] + ("" if n == 1 else f"+traj{n}") + ("" if steps is None else f"+steps{steps}")
+            + ("" if tc_start == 0 else f"+tc{tc_start}") + ("" if step == "euler" else f"+{step}"))
 
 
 def collect(grid_dirs) -> dict:
@@ -57,14 +61,6 @@ def validation_scores(run_dir: str) -> dict:
     return {how: float(np.median(ablation.option_errors(y_hat, diverged, val, how))) for how in ("none", "median")}
 
 
-def _train_seconds(run_dir: str) -> float | None:
-    try:
-        with open(os.path.join(run_dir, experiment.TIMING)) as f:
-            return float(json.load(f)["train_s"])
-    except (OSError, KeyError, ValueError):
-        return None
-
-
 def summarize(runs: dict, *, log=print) -> dict:
     """Per setting and variant: per-data-seed validation and test rows, and the peers per data seed."""
     table: dict = {}
@@ -75,7 +71,7 @@ def summarize(runs: dict, *, log=print) -> dict:
             peers = {peer: {k: p["summary"][k] for k in ("mean", "median", "nonfinite")}
                      for peer, p in r.get("peers", {}).items()}
             rows[seed] = {"validation": validation_scores(r["run_dir"]), "test": report.model_row(r),
-                          "train_s": _train_seconds(r["run_dir"]), "peers": peers}
+                          "train_s": report.train_seconds(r["run_dir"]), "peers": peers}
             if "+traj" not in name:  # the table's peers: those of the paper's data (one trajectory)
                 for peer, p in peers.items():
                     entry["peers"].setdefault(peer, {})[seed] = p

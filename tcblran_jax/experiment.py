@@ -181,6 +181,8 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
     schedule = lambda e: float(step_cfg.lr * step_cfg.lr_decay ** sum(e >= d for d in step_cfg.decay_epochs if d > 0))
     timing = {"init_s": t_init, "compile_s": 0.0, "train_s": 0.0, "devices": int(mesh.size),
               "steps_per_epoch": steps_per_epoch}
+    if latest is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
+        timing |= _trained_seconds(meta, out_dir) | {"resumed_at_epoch": start}
     epochs = num_epochs(cfg, steps_per_epoch)
     batching = t_cfg.batching or train_lib.default_batching(step_cfg)
     compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
@@ -202,7 +204,8 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
         epoch += n
         ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
         if epoch % t_cfg.checkpoint_every == 0 or epoch == epochs:
-            ckpts.save(epoch, state, {"epoch": epoch, "fingerprint": fp})
+            ckpts.save(epoch, state, {"epoch": epoch, "fingerprint": fp,
+                                      "compile_s": timing["compile_s"], "train_s": timing["train_s"]})
         loss = np.asarray(metrics["loss"][:, -1])
         diverged = np.asarray(state["diverged"])
         log.info(
@@ -213,6 +216,19 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
         )
     ckpts.close()
     return jax.tree.map(np.asarray, state), timing
+
+
+def _trained_seconds(meta: dict, out_dir: str) -> dict:
+    """Compile and train seconds up to a checkpoint: from its metadata, or (checkpoints written
+    before they held them) from the `timing.json` of the session that wrote the run."""
+    if "train_s" in meta:
+        return {k: float(meta[k]) for k in ("compile_s", "train_s")}
+    try:
+        with open(os.path.join(out_dir, TIMING)) as f:
+            previous = json.load(f)
+        return {k: float(previous[k]) for k in ("compile_s", "train_s")}
+    except (OSError, KeyError, ValueError):
+        return {}
 
 
 def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:

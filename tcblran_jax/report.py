@@ -26,6 +26,15 @@ def read_runs(runs_dir: str) -> list[dict]:
     return runs
 
 
+def train_seconds(run_dir: str) -> float | None:
+    """The seconds of training behind a finished run (its `timing.json`), or None if unrecorded."""
+    try:
+        with open(os.path.join(run_dir, "timing.json")) as f:
+            return float(json.load(f)["train_s"])
+    except (OSError, KeyError, ValueError):
+        return None
+
+
 def load_runs(runs_dir: str) -> dict:
     """`{(system, noise, model): results}` for every finished run under `runs_dir`."""
     return {(r["config"]["system"]["name"], r["config"]["noise"]["name"], r["config"]["model"]["name"]): r
@@ -173,11 +182,14 @@ def write_report(out_dir: str, *, wall_s: float | None = None, command: str = ""
     runs = load_runs(os.path.join(out_dir, "runs"))
     table = summarize_runs(runs)
     fig_paths = figures(runs, os.path.join(out_dir, "figures"))
-    summary = {"command": command, "wall_s": wall_s, "machine": machine(), "table": table,
+    seconds = [train_seconds(r["run_dir"]) for r in runs.values()]
+    train_s = None if None in seconds else float(sum(seconds))
+    summary = {"command": command, "wall_s": wall_s, "train_s": train_s, "machine": machine(), "table": table,
                "figures": [os.path.relpath(p, out_dir) for p in fig_paths]}
     ckpt_lib.write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
     md = [f"# Reproduction summary\n", f"Command: `{command}`  ", f"Machine: {summary['machine']}  ",
-          f"Wall time: {_fmt(wall_s)} s\n",
+          f"Wall time of this command: {_fmt(wall_s)} s (runs it found finished are only re-evaluated); "
+          f"training behind the runs, summed: {_fmt(train_s)} s\n",
           "Time-averaged relative error over the evaluation ICs x seeds, `mean / median (± std of the seed means)`;",
           "seeds that diverged in training are excluded and counted.\n", markdown_table(table), ""]
     ckpt_lib.write_atomic(os.path.join(out_dir, "summary.md"), "\n".join(md) + "\n")

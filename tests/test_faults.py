@@ -191,3 +191,18 @@ def test_random_arrays_are_accepted_valid_or_refused_by_name(y, u, dt):
     assert out["u"].shape[0] == out["y"].shape[0] - 1 and out["y"].shape[0] >= 2
     assert np.all(np.isfinite(out["y"])) and np.all(np.isfinite(out["u"]))
     assert np.isfinite(out["dt"]) and out["dt"] > 0
+
+
+def test_rerunning_a_finished_run_keeps_its_training_time(reference_run, tmp_path):
+    ref, args = reference_run
+    out = tmp_path / "rerun"
+    shutil.copytree(ref, out)
+    before = json.loads((out / "timing.json").read_text())
+    os.remove(out / "timing.json")  # the seconds must come from the checkpoint itself
+    proc = cli(RUN, *args, f"out_dir={out}", "train.resume=true")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    after = json.loads((out / "timing.json").read_text())
+    assert before["train_s"] > 0 and after["resumed_at_epoch"] == 120
+    for k in ("train_s", "compile_s"):
+        assert after[k] == pytest.approx(before[k], rel=1e-9), k
+    _assert_same_run(ref, out)

@@ -93,6 +93,27 @@ def fingerprint(cfg: config_lib.Config) -> str:
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _recorded_config(meta: dict, out_dir: str) -> dict | None:
+    """The config a checkpoint was trained with: its metadata, or the run's `results.json`."""
+    if "config" in meta:
+        return meta["config"]
+    try:
+        with open(os.path.join(out_dir, RESULTS)) as f:
+            return json.load(f)["config"]
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _trained_as(cfg: config_lib.Config, recorded: dict | None) -> bool:
+    """Whether a recorded config is `cfg`, reading options it lacks (added since) at their defaults."""
+    if recorded is None:
+        return False
+    try:
+        return fingerprint(config_lib.to_config(recorded)) == fingerprint(cfg)
+    except config_lib.ConfigError:  # a key that no longer exists
+        return False
+
+
 def _read_metrics(path: str, before_epoch: int) -> list[str]:
     """Lines of an existing metrics file for epochs before `before_epoch` (a torn last line is dropped)."""
     if not os.path.exists(path):
@@ -169,7 +190,7 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
         raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass train.resume=true to continue it")
     if latest is not None:
         host_state, meta = _restore_latest_readable(ckpts, jax.tree.map(np.asarray, state), out_dir)
-        if meta.get("fingerprint") != fp:
+        if meta.get("fingerprint") != fp and not _trained_as(cfg, _recorded_config(meta, out_dir)):
             raise config_lib.ConfigError(f"train.resume=true but {out_dir} was trained with a different config")
         state = jax.tree.map(jnp.asarray, host_state)
         start = int(meta["epoch"])
@@ -204,7 +225,7 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
         epoch += n
         ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
         if epoch % t_cfg.checkpoint_every == 0 or epoch == epochs:
-            ckpts.save(epoch, state, {"epoch": epoch, "fingerprint": fp,
+            ckpts.save(epoch, state, {"epoch": epoch, "fingerprint": fp, "config": config_dict(cfg),
                                       "compile_s": timing["compile_s"], "train_s": timing["train_s"]})
         loss = np.asarray(metrics["loss"][:, -1])
         diverged = np.asarray(state["diverged"])

@@ -206,3 +206,17 @@ def test_rerunning_a_finished_run_keeps_its_training_time(reference_run, tmp_pat
     for k in ("train_s", "compile_s"):
         assert after[k] == pytest.approx(before[k], rel=1e-9), k
     _assert_same_run(ref, out)
+
+
+def test_a_run_recorded_before_an_option_existed_resumes_with_it_at_its_default():
+    from tcblran_jax import config as config_lib
+    from tcblran_jax import experiment
+
+    cfg = config_lib.to_config({"system": {"name": "vdp"}, "model": {"gamma_tc": 0.5}})
+    old = experiment.config_dict(cfg)
+    del old["data"]["train_trajectories"], old["model"]["gamma_stab"]  # options added since
+    assert experiment._trained_as(cfg, old)
+    assert not experiment._trained_as(cfg, old | {"model": old["model"] | {"gamma_tc": 2.0}})
+    assert not experiment._trained_as(cfg, old | {"data": old["data"] | {"train_trajectories": 2}})
+    assert not experiment._trained_as(cfg, old | {"removed_option": 1})
+    assert not experiment._trained_as(cfg, None)

@@ -7,7 +7,7 @@ initial observations (N, n) and input sequences (N, K, m) to open-loop
 predictions (N, K + 1, n); index 0 is ``y0`` seen through the model's projection.
 
 Hyper-parameters passed as ``None`` are chosen by blocked cross-validation on the
-training trajectory only (see ``cross_validation_folds``); the chosen values and
+training trajectory only (``peer_cv``); the chosen values and
 the cross-validated score are recorded on the fitted model.
 """
 
@@ -17,16 +17,16 @@ import dataclasses
 import functools
 import itertools
 import math
-from typing import Callable, Iterator, Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
+
+from tcblran_jax import peer_cv
+from tcblran_jax.peer_cv import cross_validation_folds
 
 RANK_GRID: tuple[int, ...] = (2, 3, 4, 6, 8)
 DEGREE_GRID: tuple[int, ...] = (1, 2, 3)
 RIDGE_GRID: tuple[float, ...] = (1e-8, 1e-6, 1e-4, 1e-2)
-N_FOLDS = 4
-CV_HORIZON = 15
-_DIVERGENCE_FACTOR = 1e6  # CV error above this times the data variance scores +inf
 
 
 # --------------------------------------------------------------------------- models
@@ -91,27 +91,9 @@ class EDMDcModel:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class BilinearEDMDModel:
-    """Koopman bilinear EDMD: ``psi+ = A psi + sum_i u_i B[i] psi`` (same lift as EDMDc).
-
-    Fields: mean (n,), basis (n, r), scale, A (p, p), B (m, p, p), rank, degree,
-    ridge, relift, cv_mse.
-    """
-
-    mean: np.ndarray
-    basis: np.ndarray
-    scale: float
-    A: np.ndarray
-    B: np.ndarray
-    rank: int
-    degree: int
-    ridge: float
-    relift: bool = False
-    cv_mse: float = math.nan
-
-    @property
-    def n_channels(self) -> int:
-        return self.basis.shape[0]
+class BilinearEDMDModel(EDMDcModel):
+    """Koopman bilinear EDMD: ``psi+ = A psi + sum_i u_i B[i] psi`` (the fields and lift of EDMDc;
+    B is (m, p, p))."""
 
     @property
     def n_inputs(self) -> int:
@@ -385,53 +367,7 @@ def _n_regressors(rank: int, degree: int, m: int, bilinear: bool) -> int:
 # --------------------------------------------------------------------------- CV
 
 
-@dataclasses.dataclass(frozen=True)
-class _Fold:
-    train_samples: np.ndarray  # sample indices outside the held-out block
-    transitions: np.ndarray  # k with y[k], y[k+1] both outside the held-out block
-    starts: np.ndarray  # held-out rollout starts
-    horizon: int
-
-
-def cross_validation_folds(T: int, n_folds: int = N_FOLDS, horizon: int = CV_HORIZON) -> list[_Fold]:
-    """Contiguous held-out blocks of a length-T trajectory.
-
-    Training transitions are those with both ends outside the held-out block; the
-    held-out block is scored by rollouts of ``min(horizon, len(block) // 2)`` steps
-    from every start that keeps the rollout inside the block.
-    """
-    n_folds = min(n_folds, T // 4)
-    if n_folds < 2:
-        raise ValueError(
-            f"y: cross-validation needs T >= 8 samples; got T={T} (pass rank/degree/ridge explicitly)"
-        )
-    edges = np.linspace(0, T, n_folds + 1).round().astype(int)
-    k = np.arange(T - 1)
-    folds = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        h = int(min(horizon, max(1, (b - a) // 2)))
-        folds.append(
-            _Fold(
-                train_samples=np.concatenate([np.arange(a), np.arange(b, T)]),
-                transitions=k[(k + 1 < a) | (k >= b)],
-                starts=np.arange(a, b - h),
-                horizon=h,
-            )
-        )
-    return folds
-
-
-def _fold_mse(model: Model, y: np.ndarray, u: np.ndarray, fold: _Fold, limit: float) -> float:
-    steps = np.arange(fold.horizon)
-    idx = fold.starts[:, None] + steps
-    truth = y[np.concatenate([idx, idx[:, -1:] + 1], axis=1)]
-    with np.errstate(all="ignore"):
-        pred = predict(model, y[fold.starts], u[idx])
-        mse = float(np.mean((pred - truth) ** 2))
-    return mse if math.isfinite(mse) and mse <= limit else math.inf
-
-
-def _rank_grid(y: np.ndarray, folds: list[_Fold], rank) -> list[int]:
+def _rank_grid(y: np.ndarray, folds: list[peer_cv.Fold], rank) -> list[int]:
     if rank is not None:
         return [_check_rank(rank, min(y.shape))]
     cap = min(y.shape[1], y.shape[0] - 1, min(len(f.train_samples) for f in folds) - 1)
@@ -439,54 +375,32 @@ def _rank_grid(y: np.ndarray, folds: list[_Fold], rank) -> list[int]:
     return [r for r in RANK_GRID if r <= cap] or [cap]
 
 
-def _select(scores: dict) -> tuple:
-    """Best config (first in grid order on ties) and its mean fold score."""
-    keys = list(scores)
-    means = [float(np.mean(scores[k])) for k in keys]
-    best = int(np.argmin(means))
-    return keys[best], means[best]
-
-
 def _cv_dmdc(y, u, ranks, ridges):
-    folds = cross_validation_folds(y.shape[0])
-    limit = _DIVERGENCE_FACTOR * (float(np.mean((y - y.mean(0)) ** 2)) + 1e-300)
-    scores: dict = {(r, rd): [] for r in ranks for rd in ridges}
-    for fold in folds:
+    def fit_fold(fold):
         _, v, _ = _pca(y[fold.train_samples], centered=False)
         t = fold.transitions
-        for r in ranks:
-            if r > v.shape[1]:
-                for rd in ridges:
-                    scores[(r, rd)].append(math.inf)
-                continue
-            for rd, model in zip(ridges, _dmdc_models(v[:, :r], y[t], u[t], y[t + 1], ridges, r)):
-                scores[(r, rd)].append(_fold_mse(model, y, u, fold, limit))
-    return _select(scores)
+        return {(r, rd): model for r in ranks if r <= v.shape[1]
+                for rd, model in zip(ridges, _dmdc_models(v[:, :r], y[t], u[t], y[t + 1], ridges, r))}
+
+    return peer_cv.grid_search(y, u, [(r, rd) for r in ranks for rd in ridges], fit_fold, predict)
 
 
 def _cv_edmd(y, u, ranks, degrees, ridges, *, bilinear, relift):
-    folds = cross_validation_folds(y.shape[0])
-    limit = _DIVERGENCE_FACTOR * (float(np.mean((y - y.mean(0)) ** 2)) + 1e-300)
     m = u.shape[1]
-    n_train = min(len(f.transitions) for f in folds)
+    n_train = min(len(f.transitions) for f in cross_validation_folds(y.shape[0]))
     configs = [(r, d) for r in ranks for d in degrees
                if _n_regressors(r, d, m, bilinear) <= n_train]
     if not configs:
         configs = [(min(ranks), min(degrees))]
-    scores: dict = {(r, d, rd): [] for r, d in configs for rd in ridges}
-    for fold in folds:
+
+    def fit_fold(fold):
         mean, v, scale = _pca(y[fold.train_samples], centered=True)
         t = fold.transitions
-        for r, d in configs:
-            if r > v.shape[1]:
-                for rd in ridges:
-                    scores[(r, d, rd)].append(math.inf)
-                continue
-            models = _edmd_models(mean, v[:, :r], scale, y[t], u[t], y[t + 1], rank=r, degree=d,
-                                  ridges=ridges, bilinear=bilinear, relift=relift)
-            for rd, model in zip(ridges, models):
-                scores[(r, d, rd)].append(_fold_mse(model, y, u, fold, limit))
-    return _select(scores)
+        return {(r, d, rd): model for r, d in configs if r <= v.shape[1]
+                for rd, model in zip(ridges, _edmd_models(mean, v[:, :r], scale, y[t], u[t], y[t + 1], rank=r,
+                                                          degree=d, ridges=ridges, bilinear=bilinear, relift=relift))}
+
+    return peer_cv.grid_search(y, u, [(r, d, rd) for r, d in configs for rd in ridges], fit_fold, predict)
 
 
 # --------------------------------------------------------------------------- public fits

@@ -187,7 +187,7 @@ def write_report(out_dir: str, *, wall_s: float | None = None, command: str = ""
     summary = {"command": command, "wall_s": wall_s, "train_s": train_s, "machine": machine(), "table": table,
                "figures": [os.path.relpath(p, out_dir) for p in fig_paths]}
     ckpt_lib.write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
-    md = [f"# Reproduction summary\n", f"Command: `{command}`  ", f"Machine: {summary['machine']}  ",
+    md = ["# Reproduction summary\n", f"Command: `{command}`  ", f"Machine: {summary['machine']}  ",
           f"Wall time of this command: {_fmt(wall_s)} s (runs it found finished are only re-evaluated); "
           f"training behind the runs, summed: {_fmt(train_s)} s\n",
           "Time-averaged relative error over the evaluation ICs x seeds, `mean / median (± std of the seed means)`;",

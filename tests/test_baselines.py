@@ -16,7 +16,6 @@ from tcblran_jax.baselines import (
     DMDcModel,
     EDMDcModel,
     PersistenceModel,
-    cross_validation_folds,
     dmdc_operators,
     fit_bilinear_edmd,
     fit_dmdc,
@@ -26,6 +25,7 @@ from tcblran_jax.baselines import (
     n_dictionary_terms,
     predict,
 )
+from tcblran_jax.peer_cv import cross_validation_folds
 
 
 def _rel_err(pred, true):

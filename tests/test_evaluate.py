@@ -8,7 +8,6 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from tcblran_jax import data as data_lib
 from tcblran_jax import evaluate as eval_lib

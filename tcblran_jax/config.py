@@ -186,9 +186,16 @@ def validate(cfg: Config) -> Config:
     need(not unknown_peers, f"peers={unknown_peers} unknown; allowed: {sorted(PEERS)}")
     need(cfg.noise.snr_db is None or cfg.noise.snr_db == cfg.noise.snr_db, "noise.snr_db must be a number or null")
     if s.name != "from_file" or s.n_train is not None:
-        n_train = s.n_train
-        need(t.batch_size <= n_train, f"train.batch_size={t.batch_size} exceeds the training window system.n_train={n_train}")
-        horizon = max(m.k_m, m.k_tm)
-        need(horizon < n_train, f"model.k_m/k_tm horizon {horizon} must be < the training window system.n_train={n_train}")
+        check_window(cfg, s.n_train, f"the training window system.n_train={s.n_train}")
         need(m.k_tm <= t.batch_size, f"model.k_tm={m.k_tm} must be <= train.batch_size={t.batch_size}")
     return cfg
+
+
+def check_window(cfg: Config, n_train: int, window: str) -> None:
+    """The batch and the loss horizon fit a training window of `n_train` samples (`window` names it:
+    the configured one before simulation, the data's for a file)."""
+    batch, horizon = cfg.train.batch_size, max(cfg.model.k_m, cfg.model.k_tm)
+    if batch > n_train:
+        raise ConfigError(f"train.batch_size={batch} exceeds {window}")
+    if horizon >= n_train:
+        raise ConfigError(f"model.k_m/k_tm horizon {horizon} must be < {window}")

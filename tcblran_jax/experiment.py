@@ -62,10 +62,7 @@ def model_spec(cfg: config_lib.Config, dataset: data_lib.Dataset) -> model_lib.M
 def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.StepConfig:
     m, t = cfg.model, cfg.train
     n_train = dataset.y_train.shape[0]
-    if t.batch_size > n_train:
-        raise config_lib.ConfigError(f"train.batch_size={t.batch_size} exceeds the {n_train} training samples")
-    if max(m.k_m, m.k_tm) >= n_train:
-        raise config_lib.ConfigError(f"model.k_m={m.k_m} must be < the {n_train} training samples")
+    config_lib.check_window(cfg, n_train, f"the {n_train} training samples of the data")
     return train_lib.StepConfig(
         spec=model_spec(cfg, dataset),
         weights=losses_lib.LossWeights(m.k_m, m.k_tm, m.gamma_id, m.gamma_fwd, m.gamma_tc, m.gamma_stab,

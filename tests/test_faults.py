@@ -152,6 +152,8 @@ def test_bad_config_is_one_line_and_exit_2_before_compute(override, needle, tmp_
         ({"y": np.zeros((50, 3)), "u": np.zeros((40, 1)), "dt": 0.1}, "u: length 40"),
         ({"y": np.full((50, 3), np.nan), "u": np.zeros((49, 1)), "dt": 0.1}, "y: contains"),
         ({"y": np.zeros((5, 3)), "u": np.zeros((4, 1)), "dt": 0.1}, "y: 5 samples"),
+        ({"y": np.random.default_rng(0).normal(size=(20, 3)), "u": np.zeros((19, 1)), "dt": 0.1},
+         "train.batch_size=32 exceeds the 20 training samples of the data"),
     ],
 )
 def test_bad_data_file_from_the_cli(arrays, needle, tmp_path):

@@ -43,12 +43,13 @@ def _as_float(a) -> np.ndarray:
 
 
 def save_figure(fig: Figure, path_stem) -> list[Path]:
-    """Write `fig` to `<path_stem>.png` and `<path_stem>.pdf`, creating the parent folder."""
+    """Write `fig` to `<path_stem>.png` and `<path_stem>.pdf`, creating the parent folder; the files
+    hold no date, so the same figure is the same bytes."""
     stem = str(path_stem)
     Path(stem).parent.mkdir(parents=True, exist_ok=True)
     paths = [Path(stem + ".png"), Path(stem + ".pdf")]
     for path in paths:
-        fig.savefig(path, dpi=150)
+        fig.savefig(path, dpi=150, metadata={"CreationDate": None} if path.suffix == ".pdf" else None)
     return paths
 
 

@@ -138,3 +138,13 @@ def test_trajectory_plot_extra_states_and_bad_shapes(tmp_path):
         plots.trajectory_plot(t, x, {"BLRAN": x[:, :2]}, tmp_path / "bad")
     with pytest.raises(ValueError, match="x_true"):
         plots.trajectory_plot(t, x[:5], x, tmp_path / "bad")
+
+
+def test_the_same_figure_is_the_same_bytes_a_second_later(tmp_path, monkeypatch):
+    import time
+
+    monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)
+    first = plots.error_boxplots(make_errors(), tmp_path / "a" / "box")
+    time.sleep(1.1)  # a date in the file would now differ
+    second = plots.error_boxplots(make_errors(), tmp_path / "b" / "box")
+    assert [p.read_bytes() for p in first] == [p.read_bytes() for p in second]

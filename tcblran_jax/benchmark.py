@@ -11,14 +11,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import functools
 import glob
 import json
-import logging
 import math
 import os
-import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -40,6 +36,8 @@ from tcblran_jax import report
 from tcblran_jax.benchmark_report import format_report
 from tcblran_jax import train as train_lib
 from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.instruments import (compile_clock, cpu_meter, machine_info, read_text, reset_peak_rss, rss_mb, run_log,
+                                     spy, status_mb, timed)
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), os.pardir))
 CONF_DIR = os.path.join(REPO, "conf")
@@ -87,67 +85,7 @@ class Setting:
     windows: data_lib.Windows | None  # None: not for training (a grid cell's evaluation only)
 
 
-# ---------------------------------------------------------------- machine, noise and settings
-
-
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (the platform's processor string elsewhere)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
-
-
-def _version(module: str) -> str | None:
-    """A module's `__version__` (None if it is missing)."""
-    try:
-        return __import__(module).__version__
-    except (ImportError, AttributeError):
-        return None
-
-
-def machine_info() -> dict:
-    """CPU, cores, backend, devices and library versions of this process."""
-    devices = jax.devices()
-    return {
-        "cpu": cpu_model(), "cores": len(os.sched_getaffinity(0)), "cpu_count": os.cpu_count(),
-        "backend": jax.default_backend(), "device_count": len(devices),
-        "device_kind": devices[0].device_kind, "platform": platform.platform(),
-        "python": platform.python_version(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "x64": bool(jax.config.jax_enable_x64),
-        **{name: _version(name) for name in ("jax", "jaxlib", "flax", "optax", "numpy")},
-        "load_avg_start": list(os.getloadavg()),
-    }
-
-
-def _proc_stat_busy_s() -> float | None:
-    """Core-seconds the whole machine has spent busy since boot (/proc/stat; None off Linux)."""
-    try:
-        with open("/proc/stat") as f:
-            fields = [int(x) for x in f.readline().split()[1:]]
-    except (OSError, ValueError):
-        return None
-    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
-    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
-
-
-def _own_cpu_s() -> float:
-    """CPU seconds (user + system, all threads) this process and its finished subprocesses have used."""
-    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
-
-
-@contextlib.contextmanager
-def cpu_meter():
-    """A dict filled on exit with wall, own CPU and other processes' CPU seconds (a noise check)."""
-    out = {}
-    t0, own0, busy0 = time.perf_counter(), _own_cpu_s(), _proc_stat_busy_s()
-    yield out
-    wall, own, busy = time.perf_counter() - t0, _own_cpu_s() - own0, _proc_stat_busy_s()
-    other = None if busy is None or busy0 is None else max(busy - busy0 - own, 0.0)
-    out |= {"wall_s": wall, "own_cpu_s": own, "other_cpu_s": other,
-            "other_load": None if other is None else other / wall}
+# ---------------------------------------------------------------- settings
 
 
 def compose(overrides, conf_dir: str = CONF_DIR) -> config_lib.Config:
@@ -177,13 +115,6 @@ def train_epochs(cfg: config_lib.Config, steps_per_epoch: int) -> int:
     if hasattr(experiment, "num_epochs"):
         return experiment.num_epochs(cfg, steps_per_epoch)
     return cfg.train.epochs
-
-
-def timed(fn, *args, **kwargs):
-    """`(fn(*args, **kwargs), wall seconds)`."""
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0
 
 
 def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
@@ -365,67 +296,6 @@ def measure_steps(setting: Setting, plan: Plan) -> dict:
 # ---------------------------------------------------------------- the real training loop
 
 
-COMPILE_EVENTS = (
-    "/jax/core/compile/jaxpr_trace_duration",
-    "/jax/core/compile/jaxpr_to_mlir_module_duration",
-    "/jax/core/compile/backend_compile_duration",
-)
-
-
-@contextlib.contextmanager
-def compile_clock():
-    """A list that collects, while open, `(when, seconds)` of JAX's tracing, lowering and compiling."""
-    events = []
-
-    def listener(event: str, duration: float, **_):
-        if event in COMPILE_EVENTS:
-            events.append((time.perf_counter(), duration))
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        yield events
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
-
-
-@contextlib.contextmanager
-def spy(module, name: str):
-    """A list of `(start, end)` of every call of `module.name` while open (wrapped, then restored)."""
-    original, spans = getattr(module, name), []
-
-    @functools.wraps(original)
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return original(*args, **kwargs)
-        finally:
-            spans.append((t0, time.perf_counter()))
-
-    setattr(module, name, wrapper)
-    try:
-        yield spans
-    finally:
-        setattr(module, name, original)
-
-
-@contextlib.contextmanager
-def run_log(path: str):
-    """Send the `tcblran_jax` logger to `path` at INFO, as a Hydra run does, for the duration."""
-    logger = logging.getLogger("tcblran_jax")
-    handler = logging.FileHandler(path)
-    handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
-    old = logger.level, logger.propagate
-    logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
-    logger.propagate = False  # the file only: keep the benchmark's own output readable
-    try:
-        yield
-    finally:
-        logger.removeHandler(handler)
-        logger.level, logger.propagate = old
-        handler.close()
-
-
 def checkpoint_seconds(state, repeats: int = 3) -> float:
     """Median wall seconds of one synchronous checkpoint save of `state` (the real loop's saver)."""
     from tcblran_jax import checkpoint as ckpt_lib
@@ -441,12 +311,6 @@ def loop_counts(t: config_lib.TrainConfig, epochs: int) -> dict:
     """How many chunks (compiled calls) and checkpoints `experiment.train` makes over `epochs` from 0."""
     ends = [min(e + t.log_every, epochs) for e in range(0, epochs, t.log_every)]
     return {"chunks": len(ends), "checkpoints": sum(e % t.checkpoint_every == 0 or e == epochs for e in ends)}
-
-
-def read_text(path: str) -> str:
-    """The text of a file."""
-    with open(path) as f:
-        return f.read()
 
 
 def real_run(setting: Setting, plan: Plan) -> dict:
@@ -629,37 +493,13 @@ def measure_grid(overrides) -> dict:
 # ---------------------------------------------------------------- memory (in a subprocess)
 
 
-def _rss_mb() -> float:
-    """This process's peak RSS since it started, in MiB (Linux reports KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def _status_mb(field: str) -> float | None:
-    """`VmRSS`/`VmHWM` of /proc/self/status in MiB (None off Linux)."""
-    try:
-        with open("/proc/self/status") as f:
-            return next(int(line.split()[1]) / 1024.0 for line in f if line.startswith(field + ":"))
-    except (OSError, StopIteration):
-        return None
-
-
-def reset_peak_rss() -> bool:
-    """Reset the kernel's RSS high-water mark (VmHWM) to the current RSS; False where unsupported."""
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
-
-
 def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
     """Peak RSS of this process over compiling and running two chunks of `num_seeds` seeds.
 
     Reported for the whole process and from after the data build (the kernel's high-water mark reset).
     """
     setting, _ = prepare(name, compose([*SETTINGS[name], *overrides]))
-    after_data, data_peak = _status_mb("VmRSS"), _rss_mb()
+    after_data, data_peak = status_mb("VmRSS"), rss_mb()
     reset = reset_peak_rss()
     num_epochs = num_epochs or setting.cfg.train.log_every
     placed = place(setting, init_host(setting, num_seeds))
@@ -673,8 +513,8 @@ def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -
              if analysis is not None and hasattr(analysis, k)}
     return {"setting": name, "seeds": num_seeds, "devices": placed.devices, "epochs_per_call": num_epochs,
             "batching": placed.options.get("batching", "vmap"), "rss_after_data_mb": after_data,
-            "peak_rss_data_mb": data_peak, "peak_rss_program_mb": _status_mb("VmHWM") if reset else None,
-            "peak_rss_mb": _rss_mb(), "xla_mb": sizes, **compile_times}
+            "peak_rss_data_mb": data_peak, "peak_rss_program_mb": status_mb("VmHWM") if reset else None,
+            "peak_rss_mb": rss_mb(), "xla_mb": sizes, **compile_times}
 
 
 def memory_subprocess(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
@@ -812,7 +652,7 @@ def run(args: argparse.Namespace) -> dict:
     if "cache" not in skip:
         with stage(results, "cache", "step compile, cold and from the persistent cache, in subprocesses"):
             results["cache"] = cache_probe(args.overrides, plan.chunk_epochs or 50)
-    results["machine"] |= {"load_avg_end": list(os.getloadavg()), "peak_rss_mb": _rss_mb()}
+    results["machine"] |= {"load_avg_end": list(os.getloadavg()), "peak_rss_mb": rss_mb()}
     results["targets"] = check_targets(results)
     return results
 

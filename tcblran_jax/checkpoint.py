@@ -39,6 +39,15 @@ def write_json_atomic(path: str, obj: Any) -> None:
     write_atomic(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")
 
 
+def read_json(path: str) -> dict:
+    """The JSON object in `path`, or `{}` when the file is missing or unreadable."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return {}
+
+
 class Checkpoints:
     """An orbax `CheckpointManager` keyed by epoch, holding `{"state", "meta"}`.
 

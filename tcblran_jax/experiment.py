@@ -93,11 +93,7 @@ def _recorded_config(meta: dict, out_dir: str) -> dict | None:
     """The config a checkpoint was trained with: its metadata, or the run's `results.json`."""
     if "config" in meta:
         return meta["config"]
-    try:
-        with open(os.path.join(out_dir, RESULTS)) as f:
-            return json.load(f)["config"]
-    except (OSError, KeyError, ValueError):
-        return None
+    return ckpt_lib.read_json(os.path.join(out_dir, RESULTS)).get("config")
 
 
 def _trained_as(cfg: config_lib.Config, recorded: dict | None) -> bool:
@@ -238,14 +234,9 @@ def train(cfg: config_lib.Config, dataset: data_lib.Dataset, out_dir: str):
 def _trained_seconds(meta: dict, out_dir: str) -> dict:
     """Compile and train seconds up to a checkpoint: from its metadata, or (checkpoints written
     before they held them) from the `timing.json` of the session that wrote the run."""
-    if "train_s" in meta:
-        return {k: float(meta[k]) for k in ("compile_s", "train_s")}
-    try:
-        with open(os.path.join(out_dir, TIMING)) as f:
-            previous = json.load(f)
-        return {k: float(previous[k]) for k in ("compile_s", "train_s")}
-    except (OSError, KeyError, ValueError):
-        return {}
+    source = meta if "train_s" in meta else ckpt_lib.read_json(os.path.join(out_dir, TIMING))
+    keys = ("compile_s", "train_s")
+    return {k: float(source[k]) for k in keys} if all(k in source for k in keys) else {}
 
 
 def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:

@@ -28,11 +28,8 @@ def read_runs(runs_dir: str) -> list[dict]:
 
 def train_seconds(run_dir: str) -> float | None:
     """The seconds of training behind a finished run (its `timing.json`), or None if unrecorded."""
-    try:
-        with open(os.path.join(run_dir, "timing.json")) as f:
-            return float(json.load(f)["train_s"])
-    except (OSError, KeyError, ValueError):
-        return None
+    seconds = ckpt_lib.read_json(os.path.join(run_dir, "timing.json")).get("train_s")
+    return None if seconds is None else float(seconds)
 
 
 def load_runs(runs_dir: str) -> dict:
@@ -170,11 +167,7 @@ def _trajectory_figure(runs: dict, system: str, fig_dir: str) -> list[str]:
 
 def previous_summary(out_dir: str) -> dict:
     """The existing `summary.json` of `out_dir`, or `{}`."""
-    try:
-        with open(os.path.join(out_dir, "summary.json")) as f:
-            return json.load(f)
-    except (OSError, json.JSONDecodeError):
-        return {}
+    return ckpt_lib.read_json(os.path.join(out_dir, "summary.json"))
 
 
 def write_report(out_dir: str, *, wall_s: float | None = None, command: str = "") -> dict:

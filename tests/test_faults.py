@@ -222,3 +222,12 @@ def test_a_run_recorded_before_an_option_existed_resumes_with_it_at_its_default(
     assert not experiment._trained_as(cfg, old | {"data": old["data"] | {"train_trajectories": 2}})
     assert not experiment._trained_as(cfg, old | {"removed_option": 1})
     assert not experiment._trained_as(cfg, None)
+
+
+def test_read_json_is_empty_for_a_missing_or_torn_file(tmp_path):
+    from tcblran_jax.checkpoint import read_json, write_json_atomic
+
+    write_json_atomic(str(tmp_path / "ok.json"), {"train_s": 1.5})
+    (tmp_path / "torn.json").write_text('{"train_s": 1.')
+    assert read_json(str(tmp_path / "ok.json")) == {"train_s": 1.5}
+    assert read_json(str(tmp_path / "torn.json")) == {} and read_json(str(tmp_path / "missing.json")) == {}

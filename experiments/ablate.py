@@ -15,7 +15,8 @@ import json
 import os
 import sys
 
-from tcblran_jax import ablation, checkpoint, report
+from tcblran_jax import checkpoint
+from tcblran_studies import ablation, report
 
 
 def main(argv=None) -> int:

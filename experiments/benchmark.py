@@ -15,7 +15,7 @@ import experiments  # noqa: E402,F401  (host devices, before JAX starts)
 
 import sys  # noqa: E402
 
-from tcblran_jax import benchmark  # noqa: E402
+from tcblran_bench import benchmark  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(benchmark.main())

@@ -13,7 +13,8 @@ import experiments  # noqa: F401
 import argparse
 import sys
 
-from tcblran_jax import checkpoint, data_seeds
+from tcblran_jax import checkpoint
+from tcblran_studies import data_seeds
 
 
 def main(argv=None) -> int:

@@ -11,13 +11,13 @@ import experiments  # noqa: F401  (host devices, before JAX starts)
 
 import sys
 
-from tcblran_jax import predict_cli
+from tcblran_jax import inference
 from tcblran_jax.cli import refuse_bad_input
 
 
 @refuse_bad_input
 def main(argv: list[str]) -> None:
-    predict_cli.run(predict_cli.parse_args(argv))
+    inference.run(inference.parse_args(argv))
 
 
 if __name__ == "__main__":

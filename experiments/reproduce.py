@@ -14,7 +14,7 @@ import subprocess
 import sys
 import time
 
-from tcblran_jax import report
+from tcblran_studies import report
 
 
 def main(argv=None) -> int:
@@ -31,7 +31,7 @@ def main(argv=None) -> int:
         sweep = [
             sys.executable, "-m", "experiments.run", "-m",
             f"system={args.systems}", f"noise={args.noises}", f"model={args.models}",
-            "train.resume=true", f"out_dir={args.out}/runs/${{system.name}}_${{noise.name}}_${{model.name}}",
+            "run.resume=true", f"run.out_dir={args.out}/runs/${{system.name}}_${{noise.name}}_${{model.name}}",
             f"hydra.sweep.dir={args.out}/multirun", *overrides,
         ]
         rc = subprocess.call(sweep)

@@ -1,7 +1,9 @@
 """tcblran-jax: temporally-consistent bilinearly recurrent autoencoders for control systems."""
 
 from tcblran_jax.config import Config, ConfigError
-from tcblran_jax.data import DataError, Dataset, Scaler, file_dataset, load_trajectory_file, simulated_dataset, training_windows
+from tcblran_jax.data import DataError, Dataset, Scaler, simulated_dataset
+from tcblran_jax.files import file_dataset, load_trajectory_file
+from tcblran_jax.windows import training_windows
 from tcblran_jax.evaluate import predict, trajectory_errors
 from tcblran_jax.losses import LossWeights, consistency_loss, forward_loss, identity_loss, total_loss
 from tcblran_jax.model import ModelSpec, decode, encode, init_params, latent_rollout, latent_step, rollout, step_matrix

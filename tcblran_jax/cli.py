@@ -16,7 +16,7 @@ EXIT_BAD_INPUT = 2
 def refuse_bad_input(fn):
     """Turn `ConfigError`/`DataError` into `error: ...` on stderr and exit status 2.
 
-    Set `TCBLRAN_DEBUG=1` (or pass `debug=true`) to see the traceback instead.
+    Set `TCBLRAN_DEBUG=1` (or pass `run.debug=true`) to see the traceback instead.
     """
 
     @functools.wraps(fn)
@@ -24,7 +24,7 @@ def refuse_bad_input(fn):
         try:
             return fn(*args, **kwargs)
         except (ConfigError, DataError) as err:
-            if os.environ.get("TCBLRAN_DEBUG") or any(a == "debug=true" for a in sys.argv):
+            if os.environ.get("TCBLRAN_DEBUG") or "run.debug=true" in sys.argv:
                 raise
             logging.getLogger("tcblran_jax").debug("bad input", exc_info=True)
             print(f"error: {err}", file=sys.stderr, flush=True)

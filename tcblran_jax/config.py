@@ -1,16 +1,59 @@
-"""Typed configuration: dataclass schemas for Hydra and the checks run before any compute."""
+"""Typed configuration: dataclass schemas for Hydra, Enum choices, and the checks run before any compute.
+
+Each model and loss field is named as in `model.ModelSpec` and `losses.LossWeights`, whose
+defaults it takes, so `run.model_spec` and `run.loss_weights` build those by name. How a process
+runs (resume, paths, logging, checkpoint cadence, devices, batching) lives in `RunConfig`,
+outside the recorded config and its fingerprint.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 from dataclasses import field
 from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from tcblran_jax.losses import LossWeights
+from tcblran_jax.model import Discretization, ModelSpec
+from tcblran_jax.peers import PEERS
+from tcblran_jax.systems import SYSTEMS
+
 
 class ConfigError(ValueError):
     """A configuration that cannot run, naming the field and what is allowed."""
+
+
+class EvalICs(str, enum.Enum):
+    """Where the evaluation initial conditions come from: the dataset's tail (the paper) or the fit window's."""
+
+    dataset_tail = "dataset_tail"
+    window_tail = "window_tail"
+
+
+class Split(str, enum.Enum):
+    test = "test"
+    validation = "validation"
+
+
+class Ensemble(str, enum.Enum):
+    """The headline prediction: each seed, or the seeds' mean or element-wise median."""
+
+    none = "none"
+    mean = "mean"
+    median = "median"
+
+
+class Batching(str, enum.Enum):
+    """Seeds on one device: batched by `vmap`, or one after another by `lax.map`."""
+
+    vmap = "vmap"
+    map = "map"
+
+
+def _default(cls, name: str):
+    return cls.__dataclass_fields__[name].default
 
 
 @dataclasses.dataclass
@@ -40,30 +83,30 @@ class DataConfig:
     per_channel_scaling: bool = False
     num_eval: int = 30
     eval_steps: int = 250  # states per evaluation trajectory, x_0 ... x_{K-1}
-    eval_ics: str = "dataset_tail"  # or "window_tail"
-    split: str = "test"  # or "validation"
+    eval_ics: EvalICs = EvalICs.dataset_tail
+    split: Split = Split.test
     train_trajectories: int = 1  # simulated systems: more training trajectories from random initial states
 
 
 @dataclasses.dataclass
 class ModelConfig:
     name: str = "tcblran"
-    latent_dim: int = 12
-    hidden: int = 128
-    depth: int = 2  # hidden layers per encoder / decoder
-    discretization: str = "euler"  # or "expm"
-    a_scale: float = 0.99
-    b_init_std: float = 0.01
-    k_m: int = 12
-    k_tm: int = 2
-    gamma_id: float = 1.0
-    gamma_fwd: float = 1.0
-    gamma_tc: float = 2.0
+    latent_dim: int = _default(ModelSpec, "latent_dim")
+    hidden: int = _default(ModelSpec, "hidden")
+    depth: int = _default(ModelSpec, "depth")  # hidden layers per encoder / decoder
+    discretization: Discretization = _default(ModelSpec, "discretization")
+    a_scale: float = _default(ModelSpec, "a_scale")
+    b_init_std: float = _default(ModelSpec, "b_init_std")
+    k_m: int = _default(LossWeights, "k_m")
+    k_tm: int = _default(LossWeights, "k_tm")
+    gamma_id: float = _default(LossWeights, "gamma_id")
+    gamma_fwd: float = _default(LossWeights, "gamma_fwd")
+    gamma_tc: float = _default(LossWeights, "gamma_tc")
+    gamma_stab: float = _default(LossWeights, "gamma_stab")  # latent stability penalty weight (0: off, the paper)
+    stab_radius: float = _default(LossWeights, "stab_radius")  # penalise ||A~ + B~ u||_2 above this
     tc_start_epoch: int = 0
-    reencode_every: int = 0  # evaluation/prediction: decode and re-encode every r steps (0: never, the paper)
-    ensemble: str = "none"  # headline prediction: each seed ("none"), or the seeds' "mean" or "median"
-    gamma_stab: float = 0.0  # latent stability penalty weight (0: off, the paper)
-    stab_radius: float = 1.0  # penalise spectral norms of A~ + B~ u above this, u over the input range
+    reencode_every: Optional[int] = None  # prediction: decode and re-encode every r steps (None: never, the paper)
+    ensemble: Ensemble = Ensemble.none
 
 
 @dataclasses.dataclass
@@ -78,11 +121,19 @@ class TrainConfig:
     decay_epochs: list[int] = field(default_factory=lambda: [30, 100, 200, 400])
     weight_decay: float = 0.1
     grad_clip: float = 0.05
-    checkpoint_every: int = 100  # epochs per compiled chunk and per checkpoint
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """How this process runs: nothing here changes the numbers."""
+
+    out_dir: Optional[str] = None  # None: the Hydra run directory
     resume: bool = False
+    debug: bool = False  # tracebacks instead of one-line errors
+    log_every: int = 50  # epochs per compiled chunk, metrics line and log line
+    checkpoint_every: int = 100  # epochs between checkpoints
     devices: Optional[int] = None  # None: every local device that divides the seed count
-    batching: Optional[str] = None  # seeds on a device: "vmap" or "map" (one by one); None: train.default_batching
-    log_every: int = 50
+    batching: Optional[Batching] = None  # None: devices.default_batching
 
 
 @dataclasses.dataclass
@@ -92,11 +143,10 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    experiment: Optional[str] = None  # the named study variant (conf/experiment/NAME.yaml) the run belongs to
     table: dict[str, Any] = field(default_factory=dict)  # the Table I column that was applied
-    peers: list[str] = field(default_factory=lambda: [
-        "dmdc", "edmdc", "bilinear_edmd", "edmdc_relift", "bilinear_edmd_relift", "persistence"])
-    out_dir: Optional[str] = None  # None: the Hydra run directory
-    debug: bool = False
+    peers: list[str] = field(default_factory=lambda: list(PEERS))  # the classical peers to fit and score
 
 
 def register() -> None:
@@ -107,7 +157,8 @@ def register() -> None:
 
 
 def to_config(cfg: DictConfig | Config | dict) -> Config:
-    """A typed `Config` from a Hydra/OmegaConf config; a misspelt key or a wrong type fails here."""
+    """A typed `Config` from a Hydra/OmegaConf config; a misspelt key, a wrong type or an unknown
+    choice fails here."""
     if isinstance(cfg, Config):
         return cfg
     try:
@@ -117,77 +168,83 @@ def to_config(cfg: DictConfig | Config | dict) -> Config:
     return OmegaConf.to_object(merged)
 
 
-_CHOICES = {
-    "model.discretization": ("euler", "expm"),
-    "data.eval_ics": ("dataset_tail", "window_tail"),
-    "data.split": ("test", "validation"),
-    "train.batching": (None, "vmap", "map"),
-    "model.ensemble": ("none", "mean", "median"),
-}
+def recorded(cfg: Config) -> dict:
+    """The config as recorded with results: everything but `run` (choices as plain strings)."""
+    d = OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True, enum_to_str=True)
+    d.pop("run")
+    return d
 
 
-def _get(cfg: Config, dotted: str):
-    obj = cfg
-    for part in dotted.split("."):
-        obj = getattr(obj, part)
-    return obj
+def _need(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)
+
+
+def _validate_system(cfg: Config) -> None:
+    s, d = cfg.system, cfg.data
+    if s.name == "from_file":
+        _need(bool(d.path), "system=from_file needs data.path=FILE.npz")
+        _need(d.train_trajectories == 1,
+              "data.train_trajectories > 1 needs a simulated system (system=from_file reads one trajectory)")
+        return
+    _need(s.name in SYSTEMS or bool(s._target_),
+          f"system.name={s.name!r}; allowed: {sorted(SYSTEMS) + ['from_file']} or a system._target_")
+    _need(s.n_train is not None and 2 <= s.n_train <= s.num_samples,
+          f"system.n_train={s.n_train} must lie in [2, system.num_samples={s.num_samples}]")
+    _need(s.dt > 0, f"system.dt={s.dt} must be > 0")
+    _need(s.u_max >= 0, f"system.u_max={s.u_max} must be >= 0")
+    _need(s.hold >= 1, f"system.hold={s.hold} must be >= 1")
+    _need(s.lift_dim >= len(s.x0), f"system.lift_dim={s.lift_dim} must be >= the state dimension {len(s.x0)}")
+    _need(1 <= d.num_eval <= s.num_samples, f"data.num_eval={d.num_eval} must lie in [1, {s.num_samples}]")
+
+
+def _validate_model(m: ModelConfig) -> None:
+    _need(m.latent_dim >= 1 and m.hidden >= 1 and m.depth >= 0,
+          "model.latent_dim, model.hidden must be >= 1 and model.depth >= 0")
+    _need(m.k_m >= 1, f"model.k_m={m.k_m} must be >= 1")
+    _need(m.k_tm >= 1, f"model.k_tm={m.k_tm} must be >= 1 (1 switches the consistency term off)")
+    for g in ("gamma_id", "gamma_fwd", "gamma_tc"):
+        _need(getattr(m, g) >= 0, f"model.{g}={getattr(m, g)} must be >= 0")
+    _need(m.gamma_stab >= 0 and m.stab_radius > 0, "model.gamma_stab must be >= 0 and model.stab_radius > 0")
+    _need(m.reencode_every is None or m.reencode_every >= 1,
+          f"model.reencode_every={m.reencode_every} must be >= 1 or null (never)")
+
+
+def _validate_train(t: TrainConfig) -> None:
+    _need(t.seeds >= 1, f"train.seeds={t.seeds} must be >= 1")
+    _need(t.epochs >= 1, f"train.epochs={t.epochs} must be >= 1")
+    _need(t.steps is None or t.steps >= 1, f"train.steps={t.steps} must be >= 1 or null")
+    _need(t.lr > 0, f"train.lr={t.lr} must be > 0")
+    _need(t.lr_decay > 0, f"train.lr_decay={t.lr_decay} must be > 0")
+    _need(t.weight_decay >= 0, f"train.weight_decay={t.weight_decay} must be >= 0")
+    _need(t.grad_clip > 0, f"train.grad_clip={t.grad_clip} must be > 0")
+    _need(t.batch_size >= 1, f"train.batch_size={t.batch_size} must be >= 1")
+    _need(list(t.decay_epochs) == sorted(set(t.decay_epochs)),
+          f"train.decay_epochs={list(t.decay_epochs)} must be strictly increasing")
+    _need(all(e >= 0 for e in t.decay_epochs), f"train.decay_epochs={list(t.decay_epochs)} must be >= 0")
+
+
+def _validate_run(r: RunConfig) -> None:
+    _need(r.checkpoint_every >= 1, f"run.checkpoint_every={r.checkpoint_every} must be >= 1")
+    _need(r.devices is None or r.devices >= 1, f"run.devices={r.devices} must be >= 1 or null")
 
 
 def validate(cfg: Config) -> Config:
     """Semantic checks, run before any data is simulated or any model compiled."""
-    from tcblran_jax.systems import SYSTEMS
-
-    s, m, t, d = cfg.system, cfg.model, cfg.train, cfg.data
-
-    def need(ok: bool, msg: str):
-        if not ok:
-            raise ConfigError(msg)
-
-    for key, allowed in _CHOICES.items():
-        need(_get(cfg, key) in allowed, f"{key}={_get(cfg, key)!r}; allowed: {list(allowed)}")
-    if s.name == "from_file":
-        need(bool(d.path), "system=from_file needs data.path=FILE.npz")
-    else:
-        need(s.name in SYSTEMS or bool(s._target_), f"system.name={s.name!r}; allowed: {sorted(SYSTEMS) + ['from_file']} or a system._target_")
-        need(s.n_train is not None and 2 <= s.n_train <= s.num_samples,
-             f"system.n_train={s.n_train} must lie in [2, system.num_samples={s.num_samples}]")
-        need(s.dt > 0, f"system.dt={s.dt} must be > 0")
-        need(s.u_max >= 0, f"system.u_max={s.u_max} must be >= 0")
-        need(s.hold >= 1, f"system.hold={s.hold} must be >= 1")
-        need(s.lift_dim >= len(s.x0), f"system.lift_dim={s.lift_dim} must be >= the state dimension {len(s.x0)}")
-        need(d.num_eval >= 1 and d.num_eval <= s.num_samples, f"data.num_eval={d.num_eval} must lie in [1, {s.num_samples}]")
-    need(d.eval_steps >= 2, f"data.eval_steps={d.eval_steps} must be >= 2")
-    need(d.train_trajectories >= 1, f"data.train_trajectories={d.train_trajectories} must be >= 1")
-    need(d.train_trajectories == 1 or s.name != "from_file",
-         "data.train_trajectories > 1 needs a simulated system (system=from_file reads one trajectory)")
-    need(t.epochs >= 1, f"train.epochs={t.epochs} must be >= 1")
-    need(t.steps is None or t.steps >= 1, f"train.steps={t.steps} must be >= 1 or null")
-    need(m.reencode_every >= 0, f"model.reencode_every={m.reencode_every} must be >= 0 (0: never)")
-    need(m.gamma_stab >= 0 and m.stab_radius > 0, "model.gamma_stab must be >= 0 and model.stab_radius > 0")
-    need(t.seeds >= 1, f"train.seeds={t.seeds} must be >= 1")
-    need(t.lr > 0, f"train.lr={t.lr} must be > 0")
-    need(0 < t.lr_decay, f"train.lr_decay={t.lr_decay} must be > 0")
-    need(t.weight_decay >= 0, f"train.weight_decay={t.weight_decay} must be >= 0")
-    need(t.grad_clip > 0, f"train.grad_clip={t.grad_clip} must be > 0")
-    need(t.batch_size >= 1, f"train.batch_size={t.batch_size} must be >= 1")
-    need(t.checkpoint_every >= 1, f"train.checkpoint_every={t.checkpoint_every} must be >= 1")
-    need(list(t.decay_epochs) == sorted(t.decay_epochs) and len(set(t.decay_epochs)) == len(t.decay_epochs),
-         f"train.decay_epochs={list(t.decay_epochs)} must be strictly increasing")
-    need(all(e >= 0 for e in t.decay_epochs), f"train.decay_epochs={list(t.decay_epochs)} must be >= 0")
-    need(t.devices is None or t.devices >= 1, f"train.devices={t.devices} must be >= 1 or null")
-    need(m.latent_dim >= 1 and m.hidden >= 1 and m.depth >= 0, "model.latent_dim, model.hidden must be >= 1 and model.depth >= 0")
-    need(m.k_m >= 1, f"model.k_m={m.k_m} must be >= 1")
-    need(m.k_tm >= 1, f"model.k_tm={m.k_tm} must be >= 1 (1 switches the consistency term off)")
-    for g in ("gamma_id", "gamma_fwd", "gamma_tc"):
-        need(getattr(m, g) >= 0, f"model.{g}={getattr(m, g)} must be >= 0")
-    from tcblran_jax.baselines import PEERS
-
+    _validate_system(cfg)
+    _validate_model(cfg.model)
+    _validate_train(cfg.train)
+    _validate_run(cfg.run)
+    d = cfg.data
+    _need(d.eval_steps >= 2, f"data.eval_steps={d.eval_steps} must be >= 2")
+    _need(d.train_trajectories >= 1, f"data.train_trajectories={d.train_trajectories} must be >= 1")
     unknown_peers = sorted(set(cfg.peers) - set(PEERS))
-    need(not unknown_peers, f"peers={unknown_peers} unknown; allowed: {sorted(PEERS)}")
-    need(cfg.noise.snr_db is None or cfg.noise.snr_db == cfg.noise.snr_db, "noise.snr_db must be a number or null")
-    if s.name != "from_file" or s.n_train is not None:
-        check_window(cfg, s.n_train, f"the training window system.n_train={s.n_train}")
-        need(m.k_tm <= t.batch_size, f"model.k_tm={m.k_tm} must be <= train.batch_size={t.batch_size}")
+    _need(not unknown_peers, f"peers={unknown_peers} unknown; allowed: {sorted(PEERS)}")
+    _need(cfg.noise.snr_db is None or cfg.noise.snr_db == cfg.noise.snr_db, "noise.snr_db must be a number or null")
+    if cfg.system.name != "from_file" or cfg.system.n_train is not None:
+        check_window(cfg, cfg.system.n_train, f"the training window system.n_train={cfg.system.n_train}")
+        _need(cfg.model.k_tm <= cfg.train.batch_size,
+              f"model.k_tm={cfg.model.k_tm} must be <= train.batch_size={cfg.train.batch_size}")
     return cfg
 
 

@@ -13,14 +13,14 @@ from tcblran_jax.data import Dataset, Scaler
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "reencode_every"))
-def _rollout_seeds(spec, params, y0, u, reencode_every=0):
+def _rollout_seeds(spec, params, y0, u, reencode_every=None):
     one = functools.partial(model_lib.rollout, spec, reencode_every=reencode_every)
     per_ic = jax.vmap(one, in_axes=(None, 0, 0))
     return jax.vmap(per_ic, in_axes=(0, None, None))(params, y0, u)
 
 
 def predict(spec: model_lib.ModelSpec, params, scaler: Scaler, y0: np.ndarray, u: np.ndarray,
-            *, reencode_every: int = 0) -> np.ndarray:
+            *, reencode_every: int | None = None) -> np.ndarray:
     """Raw `y0 (N, n)` under `u (N, K, m)` -> raw predictions `(S, N, K+1, n)` for stacked params."""
     y0_scaled = jnp.asarray(scaler.scale(np.asarray(y0, np.float64)), jnp.float32)
     y_scaled = _rollout_seeds(spec, params, y0_scaled, jnp.asarray(u, jnp.float32), reencode_every)
@@ -99,7 +99,8 @@ def summarize(errors_SxN: np.ndarray, vs_time_SxNxK: np.ndarray, diverged_S: np.
     }
 
 
-def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S, *, reencode_every: int = 0) -> dict:
+def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S, *,
+             reencode_every: int | None = None) -> dict:
     """Score stacked seeds on the dataset's clean evaluation trajectories (open loop from y_0).
 
     Besides each seed, the seed-mean and seed-median ensembles are scored (`"ensemble"`).
@@ -118,15 +119,15 @@ def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S, *,
 
 def evaluate_peers(dataset: Dataset, names) -> dict:
     """Fit each classical peer on the (noisy, lifted, raw) training trajectories and score it alike."""
-    from tcblran_jax import baselines
+    from tcblran_jax import peers
 
     out = {}
     for name in names:
-        if name not in baselines.PEERS:
-            raise ValueError(f"unknown peer {name!r}; allowed: {sorted(baselines.PEERS)}")
+        if name not in peers.PEERS:
+            raise ValueError(f"unknown peer {name!r}; allowed: {sorted(peers.PEERS)}")
         with np.errstate(all="ignore"):  # a peer may blow up on long rollouts: that is its score
-            fitted = baselines.PEERS[name](dataset.y_train, dataset.u_train, extra=dataset.extra_train)
-            y_hat = baselines.predict(fitted, dataset.eval_y[:, 0], dataset.eval_u)
+            fitted = peers.PEERS[name](dataset.y_train, dataset.u_train, extra=dataset.extra_train)
+            y_hat = peers.predict(fitted, dataset.eval_y[:, 0], dataset.eval_u)
             errors, vs_time = trajectory_errors(y_hat, dataset.eval_y, dataset.state_basis)
         hyper = {k: getattr(fitted, k) for k in ("rank", "degree", "ridge") if hasattr(fitted, k)}
         out[name] = {"summary": _stats(errors), "per_ic": _json_list(errors), "hyper": hyper,

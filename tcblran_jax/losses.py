@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from tcblran_jax import model as model_lib
+from tcblran_jax.windows import Windows
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,13 +98,13 @@ def spectral_norm(mat, iterations: int = 50):
     return jnp.linalg.norm(mat @ v)
 
 
-def total_loss(spec: model_lib.ModelSpec, params, batch, weights: LossWeights, tc_on=True):
-    """`gamma_id L_id + gamma_fwd L_fwd + gamma_tc L_tc` on a batch `{"y", "u", "mask"}`.
+def total_loss(spec: model_lib.ModelSpec, params, batch: Windows, weights: LossWeights, tc_on=True):
+    """`gamma_id L_id + gamma_fwd L_fwd + gamma_tc L_tc` on a batch of windows.
 
-    `batch["y"] (M, K+1, n)`, `batch["u"] (M, K, m)`, `batch["mask"] (M, K+1)` with K the horizon.
+    `batch.y (M, K+1, n)`, `batch.u (M, K, m)`, `batch.mask (M, K+1)` with K the horizon.
     Returns `(loss, {"loss/id", "loss/fwd", "loss/tc"})`; `tc_on` gates the consistency term.
     """
-    y, u, mask = batch["y"], batch["u"], batch["mask"]
+    y, u, mask = batch
     z0 = model_lib.encode(spec, params, y[:, 0])
     z = model_lib.latent_rollout(spec, params, z0, u[:, : weights.horizon])
     y_hat = model_lib.decode(spec, params, z[:, : weights.k_m + 1])

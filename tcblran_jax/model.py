@@ -7,6 +7,7 @@ and is only ever called through `apply`, so the training core jits and vmaps pla
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 from typing import Any
 
@@ -44,6 +45,13 @@ class MLP(nn.Module):
         return x
 
 
+class Discretization(str, enum.Enum):
+    """The latent step: `euler` z' = (A + sum B_i u_i) z (the paper); `expm` z' = expm((A + sum B_i u_i) dt) z."""
+
+    euler = "euler"
+    expm = "expm"
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelSpec:
     """The static shape of a model: everything but its parameters (hashable, a jit static)."""
@@ -53,14 +61,15 @@ class ModelSpec:
     latent_dim: int = 12
     hidden: int = 128
     depth: int = 2
-    discretization: str = "euler"  # "euler": z' = (A + sum B_i u_i) z; "expm": z' = expm((A + sum B_i u_i) dt) z
+    discretization: Discretization = Discretization.euler
     dt: float = 0.1
     a_scale: float = 0.99
     b_init_std: float = 0.01
 
     def __post_init__(self):
-        if self.discretization not in ("euler", "expm"):
-            raise ValueError(f"discretization={self.discretization!r}; allowed: ['euler', 'expm']")
+        if self.discretization not in tuple(Discretization):
+            raise ValueError(f"discretization={self.discretization!r}; allowed: {[d.value for d in Discretization]}")
+        object.__setattr__(self, "discretization", Discretization(self.discretization))
 
     @property
     def encoder(self) -> MLP:
@@ -147,13 +156,14 @@ def reencoded_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Arr
     return jnp.concatenate([z0[..., None, :], jnp.moveaxis(zs, 0, -2)], axis=-2)
 
 
-def rollout(spec: ModelSpec, params: Params, y0: jax.Array, u: jax.Array, *, reencode_every: int = 0) -> jax.Array:
+def rollout(spec: ModelSpec, params: Params, y0: jax.Array, u: jax.Array, *,
+            reencode_every: int | None = None) -> jax.Array:
     """Open-loop prediction: scaled `y0 (..., n)` under `u (..., K, m)` -> `(..., K+1, n)`.
 
-    Index 0 is the reconstruction of `y0`. `reencode_every=r > 0` decodes and re-encodes the
-    latent state every r steps (0, the paper's rollout, never does).
+    Index 0 is the reconstruction of `y0`. `reencode_every=r` decodes and re-encodes the latent
+    state every r steps (`None`, the paper's rollout, never does).
     """
     z0 = encode(spec, params, y0)
-    if reencode_every > 0:
+    if reencode_every is not None:
         return decode(spec, params, reencoded_rollout(spec, params, z0, u, reencode_every))
     return decode(spec, params, latent_rollout(spec, params, z0, u))

@@ -9,16 +9,27 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, PartitionSpec
 
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
-from tcblran_jax.data import Windows
+from tcblran_jax.windows import Windows
+
+
+class TrainState(NamedTuple):
+    """One seed's training state (stacked along a leading seed axis for several)."""
+
+    params: model_lib.Params
+    opt_state: Any  # optax state of `StepConfig.optimizer`
+    diverged: jax.Array  # bool: frozen at its last finite parameters
+    diverged_epoch: jax.Array  # int32: the epoch it diverged in, -1 if it did not
+    shuffle_key: jax.Array  # uint32 key data of the batch-order key
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +46,10 @@ class StepConfig:
     decay_epochs: tuple[int, ...]
     weight_decay: float
     grad_clip: float
+
+    def learning_rate(self, epoch: int) -> float:
+        """The learning rate during `epoch` (host side, for the metrics)."""
+        return float(self.lr * self.lr_decay ** sum(epoch >= d for d in self.decay_epochs if d > 0))
 
     @property
     def optimizer(self) -> optax.GradientTransformation:
@@ -97,38 +112,38 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
 
-def train_step(state, batch, epoch, *, cfg: StepConfig):
+def train_step(state: TrainState, batch: Windows, epoch, *, cfg: StepConfig) -> tuple[TrainState, dict]:
     """Loss, gradients, clipping and AdamW update for one seed; `(state, metrics)`."""
     tc_on = epoch >= cfg.tc_start_epoch
     (loss, terms), grads = jax.value_and_grad(losses_lib.total_loss, argnums=1, has_aux=True)(
-        cfg.spec, state["params"], batch, cfg.weights, tc_on
+        cfg.spec, state.params, batch, cfg.weights, tc_on
     )
-    updates, opt_state = cfg.optimizer.update(grads, state["opt_state"], state["params"])
-    params = optax.apply_updates(state["params"], updates)
-    ok = jnp.isfinite(loss) & _all_finite(params) & ~state["diverged"]
+    updates, opt_state = cfg.optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    ok = jnp.isfinite(loss) & _all_finite(params) & ~state.diverged
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
-    newly_diverged = ~ok & ~state["diverged"]
-    state = {
-        "params": keep(params, state["params"]),
-        "opt_state": keep(opt_state, state["opt_state"]),
-        "diverged": state["diverged"] | newly_diverged,
-        "diverged_epoch": jnp.where(newly_diverged, epoch, state["diverged_epoch"]),
-        "shuffle_key": state["shuffle_key"],
-    }
+    newly_diverged = ~ok & ~state.diverged
+    state = TrainState(
+        params=keep(params, state.params),
+        opt_state=keep(opt_state, state.opt_state),
+        diverged=state.diverged | newly_diverged,
+        diverged_epoch=jnp.where(newly_diverged, epoch, state.diverged_epoch),
+        shuffle_key=state.shuffle_key,
+    )
     metrics = {"loss": loss, **terms, "grad_norm": optax.global_norm(grads)}
     return state, metrics
 
 
-def run_epochs(state, windows: dict, first_epoch, *, cfg: StepConfig, num_epochs: int):
+def run_epochs(state: TrainState, windows: Windows, first_epoch, *, cfg: StepConfig, num_epochs: int):
     """`num_epochs` epochs for one seed from `first_epoch`; per-epoch mean metrics `(num_epochs,)`."""
-    key = jax.random.wrap_key_data(state["shuffle_key"])
+    key = jax.random.wrap_key_data(state.shuffle_key)
     m = cfg.batch_size
 
     def epoch_body(state, epoch):
         order = jax.random.permutation(jax.random.fold_in(key, epoch), cfg.num_blocks)
 
         def block_body(state, block):
-            batch = {k: jax.lax.dynamic_slice_in_dim(v, block * m, m, axis=0) for k, v in windows.items()}
+            batch = jax.tree.map(lambda v: jax.lax.dynamic_slice_in_dim(v, block * m, m, axis=0), windows)
             return train_step(state, batch, epoch, cfg=cfg)
 
         state, metrics = jax.lax.scan(block_body, state, order)
@@ -136,21 +151,6 @@ def run_epochs(state, windows: dict, first_epoch, *, cfg: StepConfig, num_epochs
 
     epochs = first_epoch + jnp.arange(num_epochs, dtype=jnp.int32)
     return jax.lax.scan(epoch_body, state, epochs)
-
-
-MAP_THRESHOLD = 200_000  # decoder rows x width above which XLA:CPU runs seeds faster one by one
-
-
-def default_batching(cfg: StepConfig) -> str:
-    """`vmap` for accelerators and small CPU programs, `map` for large CPU programs.
-
-    On XLA:CPU a vmapped matmul becomes a batched dot; for the VdP setting (64 x 33 decoder rows,
-    width 192) that runs 2.4x slower than issuing the seeds' dots one after another, while for the
-    pendulum setting (32 x 13 rows, width 128) batching is 2x faster (`experiments.benchmark`).
-    """
-    rows = cfg.batch_size * (cfg.weights.k_m + 1)
-    large = rows * cfg.spec.hidden >= MAP_THRESHOLD
-    return "map" if jax.default_backend() == "cpu" and large else "vmap"
 
 
 def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs: int,
@@ -198,37 +198,18 @@ def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
 def _init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
     params = jax.vmap(functools.partial(model_lib.init_params, cfg.spec))(init_keys)
     num = init_keys.shape[0]
-    return {
-        "params": params,
-        "opt_state": jax.vmap(cfg.optimizer.init)(params),
-        "diverged": jnp.zeros((num,), bool),
-        "diverged_epoch": jnp.full((num,), -1, jnp.int32),
-        "shuffle_key": jax.vmap(jax.random.key_data)(shuffle_keys),
-    }
+    return TrainState(
+        params=params,
+        opt_state=jax.vmap(cfg.optimizer.init)(params),
+        diverged=jnp.zeros((num,), bool),
+        diverged_epoch=jnp.full((num,), -1, jnp.int32),
+        shuffle_key=jax.vmap(jax.random.key_data)(shuffle_keys),
+    )
 
 
-def windows_to_device(windows: Windows, horizon: int) -> dict:
-    """Training windows as float32 device arrays `{"y", "u", "mask"}`."""
-    return {
-        "y": jnp.asarray(windows.y, jnp.float32),
-        "u": jnp.asarray(windows.u[:, :horizon], jnp.float32),
-        "mask": jnp.asarray(windows.mask),
-    }
+def windows_to_device(windows: Windows, horizon: int) -> Windows:
+    """Training windows as float32 device arrays (the mask stays bool)."""
+    return Windows(y=jnp.asarray(windows.y, jnp.float32), u=jnp.asarray(windows.u[:, :horizon], jnp.float32),
+                   mask=jnp.asarray(windows.mask))
 
 
-def seed_mesh(num_seeds: int, max_devices: int | None = None) -> Mesh:
-    """A 1-D mesh over the largest number of local devices that divides the seed count."""
-    devices = jax.local_devices()
-    limit = min(len(devices), max_devices or len(devices), num_seeds)
-    count = max(d for d in range(1, limit + 1) if num_seeds % d == 0)
-    return Mesh(np.array(devices[:count]), ("seeds",))
-
-
-def shard_seeds(tree, mesh: Mesh):
-    """Place the leading (seed) axis of every leaf across `mesh`."""
-    sharding = NamedSharding(mesh, PartitionSpec("seeds"))
-    return jax.device_put(tree, sharding)
-
-
-def replicate(tree, mesh: Mesh):
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

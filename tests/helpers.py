@@ -7,7 +7,7 @@ import sys
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # A small, fast configuration of the real pipeline (pendulum, 2 seeds, narrow networks).
-SMALL = ["train.seeds=2", "model.hidden=16", "train.log_every=5", "train.checkpoint_every=5", "peers=[dmdc]"]
+SMALL = ["train.seeds=2", "model.hidden=16", "run.log_every=5", "run.checkpoint_every=5", "peers=[dmdc]"]
 
 
 def cli(module: str, *args: str, timeout: float = 300, **popen) -> subprocess.CompletedProcess:

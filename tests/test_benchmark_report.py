@@ -3,8 +3,8 @@
 import json
 import os
 
-from tcblran_jax import benchmark
-from tcblran_jax.benchmark_report import format_report, md_table
+from tcblran_bench import benchmark
+from tcblran_bench.report import format_report, md_table
 
 RESULTS = os.path.join(os.path.dirname(__file__), os.pardir, "results", "benchmark_cpu.json")
 

@@ -128,11 +128,9 @@ BAD = [
     (["train.decay_epochs=[30,30]"], "train.decay_epochs"),
     (["system=from_file"], "data.path"),
     (["system.name=nosuchsystem"], "system.name"),
-    (["model.discretization=rk4"], "model.discretization"),
     (["system=vdp", "train.batch_size=300"], "train.batch_size"),
     (["system.n_train=1"], "system.n_train"),
     (["train.grad_clip=0"], "train.grad_clip"),
-    (["data.split=train"], "data.split"),
 ]
 
 
@@ -142,6 +140,31 @@ def test_validate_rejects(compose, overrides, field):
     with pytest.raises(ConfigError) as info:
         validate(cfg)
     assert field in str(info.value), f"{overrides}: {info.value}"
+
+
+CHOICES = [
+    ("model.discretization=rk4", "[euler, expm]"),
+    ("data.split=train", "[test, validation]"),
+    ("data.eval_ics=middle", "[dataset_tail, window_tail]"),
+    ("model.ensemble=mode", "[none, mean, median]"),
+    ("run.batching=pmap", "[vmap, map]"),
+]
+
+
+@pytest.mark.parametrize("override,allowed", CHOICES)
+def test_unknown_choices_fail_at_composition_naming_the_allowed_ones(compose, override, allowed):
+    with pytest.raises((ConfigError, HydraException, OmegaConfBaseException)) as info:
+        compose([override])
+    message = f"{info.value} {info.value.__cause__}"  # Hydra prints both
+    assert allowed in message and override.split("=")[1] in message
+
+
+def test_choices_compare_as_strings_and_record_as_strings(compose):
+    cfg = validate(compose(["model.discretization=expm", "model.ensemble=median"]))
+    assert cfg.model.discretization == "expm" and cfg.model.ensemble == "median"
+    recorded = config_lib.recorded(cfg)
+    assert recorded["model"]["discretization"] == "expm" and type(recorded["model"]["ensemble"]) is str
+    assert "run" not in recorded
 
 
 def test_validate_accepts_from_file_with_a_path(compose):

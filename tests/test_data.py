@@ -9,20 +9,12 @@ import jax
 import numpy as np
 import pytest
 
+from tcblran_jax import files as files_lib
+from tcblran_jax import windows as windows_lib
 from tcblran_jax import data as data_lib
-from tcblran_jax.data import (
-    DataError,
-    Scaler,
-    add_noise,
-    block_starts,
-    lift_matrix,
-    load_trajectory_file,
-    noise_variance,
-    num_blocks,
-    simulated_dataset,
-    training_windows,
-    validate_trajectory,
-)
+from tcblran_jax.data import DataError, Scaler, add_noise, lift_matrix, noise_variance, simulated_dataset
+from tcblran_jax.files import load_trajectory_file, validate_trajectory
+from tcblran_jax.windows import block_starts, num_blocks, training_windows
 from tcblran_jax.systems import make_system, random_control, simulate
 
 
@@ -428,7 +420,7 @@ def test_file_dataset_uses_the_file(tmp_path, key):
     a = _good_arrays()
     path = tmp_path / "traj.npz"
     np.savez(path, **a)
-    ds = data_lib.file_dataset(str(path), key=key, n_train=20, snr_db=None)
+    ds = files_lib.file_dataset(str(path), key=key, n_train=20, snr_db=None)
     np.testing.assert_array_equal(ds.y_train, a["y"][:20])
     np.testing.assert_array_equal(ds.u_train, a["u"][:19])
     np.testing.assert_array_equal(ds.eval_y, a["test_y"])
@@ -437,7 +429,7 @@ def test_file_dataset_uses_the_file(tmp_path, key):
     assert ds.dt == 0.1
     assert ds.scaler.low == a["y"][:20].min()
     with pytest.raises(DataError):
-        data_lib.file_dataset(str(path), key=key, n_train=51, snr_db=None)
+        files_lib.file_dataset(str(path), key=key, n_train=51, snr_db=None)
 
 
 # ------------------------------------------------- several training trajectories
@@ -482,7 +474,7 @@ def test_dataset_windows_never_mix_two_trajectories():
     trajs = [(rng.normal(size=(10, 2)), rng.normal(size=(9, 1))) for _ in range(2)]
     ds = data_lib.Dataset(y_train=trajs[0][0], u_train=trajs[0][1], scaler=Scaler(np.float64(0.0), np.float64(2.0)),
                           state_basis=np.eye(2), dt=0.1, eval_y=None, eval_u=None, info={}, extra_train=(trajs[1],))
-    w = data_lib.dataset_windows(ds, horizon=3, batch_size=4)
+    w = windows_lib.dataset_windows(ds, horizon=3, batch_size=4)
     assert w.y.shape == (16, 4, 2) and w.u.shape == (16, 3, 1)  # 2 whole batches per trajectory; tails dropped
     for t, (y, u) in enumerate(trajs):
         for j in range(8):
@@ -497,4 +489,4 @@ def test_dataset_windows_never_mix_two_trajectories():
     # one trajectory: the windows of the paper, cut to whole batches
     one = data_lib.Dataset(**{**ds.__dict__, "extra_train": ()})
     ref = training_windows(one.y_train_scaled, one.u_train, 3)
-    np.testing.assert_array_equal(data_lib.dataset_windows(one, 3, 4).y, ref.y[:8])
+    np.testing.assert_array_equal(windows_lib.dataset_windows(one, 3, 4).y, ref.y[:8])

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from tcblran_jax import data_seeds
+from tcblran_studies import data_seeds
 
 
 def _write_run(root, name, model, seed, trajectories=1, steps=None, **model_options):

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tcblran_jax import instruments
+from tcblran_bench import instruments
 
 
 def test_spy_records_every_call_and_restores_the_function():

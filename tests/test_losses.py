@@ -9,6 +9,7 @@ import pytest
 
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
+from tcblran_jax.windows import Windows
 from tcblran_jax.losses import LossWeights, consistency_loss, forward_loss, identity_loss, total_loss
 
 
@@ -179,7 +180,7 @@ def _batch_and_params(seed, m=5, horizon=4, remaining=6):
     mask = _mask(m, horizon, remaining)
     y = rng.uniform(-1, 1, size=(m, horizon + 1, 4)).astype(np.float32) * mask[..., None]
     u = rng.uniform(-0.15, 0.15, size=(m, horizon, 1)).astype(np.float32)
-    return params, {"y": jnp.asarray(y), "u": jnp.asarray(u), "mask": jnp.asarray(mask)}
+    return params, Windows(y=jnp.asarray(y), u=jnp.asarray(u), mask=jnp.asarray(mask))
 
 
 def _np_forward_model(params, batch, horizon):
@@ -190,7 +191,7 @@ def _np_forward_model(params, batch, horizon):
         x = np.tanh(x @ layers["dense0"]["kernel"] + layers["dense0"]["bias"])
         return x @ layers["dense1"]["kernel"] + layers["dense1"]["bias"]
 
-    y, u = np.asarray(batch["y"], np.float64), np.asarray(batch["u"], np.float64)
+    y, u = np.asarray(batch.y, np.float64), np.asarray(batch.u, np.float64)
     zs = []
     for j in range(y.shape[0]):
         z = mlp(p["encoder"], y[j, 0])
@@ -210,7 +211,7 @@ def test_total_loss_is_the_weighted_sum(gamma_tc):
     weights = LossWeights(k_m=k_m, k_tm=k_tm, gamma_id=1.3, gamma_fwd=0.6, gamma_tc=gamma_tc)
     loss, terms = total_loss(SPEC, params, batch, weights)
     z, y_hat = _np_forward_model(params, batch, weights.horizon)
-    y, mask = np.asarray(batch["y"]), np.asarray(batch["mask"])
+    y, mask = np.asarray(batch.y), np.asarray(batch.mask)
     l_id, l_fwd, l_tc = ref_identity(y_hat, y), ref_forward(y_hat, y, mask, k_m), ref_consistency(z, mask, k_tm)
     assert l_tc > 1e-4  # the consistency term is not trivially zero here
     np.testing.assert_allclose(float(terms["loss/id"]), l_id, rtol=1e-5)

@@ -9,9 +9,11 @@ import pytest
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
-from tcblran_jax import experiment
+from tcblran_jax import run as run_lib
+from tcblran_jax import trainer as trainer_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
+from tcblran_jax.windows import Windows
 
 SPEC = model_lib.ModelSpec(obs_dim=6, input_dim=2, latent_dim=4, hidden=8)
 
@@ -69,8 +71,8 @@ def test_stability_penalty_known_answer():
 
 def test_stability_penalty_is_off_by_default_and_added_when_on(params):
     rng = np.random.default_rng(0)
-    batch = {"y": jnp.asarray(rng.normal(size=(5, 4, 6)), jnp.float32),
-             "u": jnp.asarray(rng.uniform(-0.1, 0.1, (5, 3, 2)), jnp.float32), "mask": jnp.ones((5, 4), bool)}
+    batch = Windows(y=jnp.asarray(rng.normal(size=(5, 4, 6)), jnp.float32),
+                    u=jnp.asarray(rng.uniform(-0.1, 0.1, (5, 3, 2)), jnp.float32), mask=jnp.ones((5, 4), bool))
     w = losses_lib.LossWeights(k_m=3, k_tm=2)
     base, terms = losses_lib.total_loss(SPEC, params, batch, w)
     assert "loss/stab" not in terms
@@ -84,8 +86,8 @@ def test_stability_penalty_is_off_by_default_and_added_when_on(params):
 
 def test_training_length_in_steps(compose):
     cfg = compose(["train.steps=10"])
-    assert experiment.num_epochs(cfg, steps_per_epoch=4) == 3
-    assert experiment.num_epochs(compose([]), steps_per_epoch=4) == 600
+    assert trainer_lib.num_epochs(cfg, steps_per_epoch=4) == 3
+    assert trainer_lib.num_epochs(compose([]), steps_per_epoch=4) == 600
     with pytest.raises(config_lib.ConfigError, match="train.steps"):
         config_lib.validate(compose(["train.steps=0"]))
     with pytest.raises(config_lib.ConfigError, match="model.reencode_every"):
@@ -104,14 +106,14 @@ def test_tcblran_plus_is_table_one_plus_the_validated_options(compose):
     for field in ("hidden", "k_m", "k_tm", "gamma_fwd", "gamma_tc", "latent_dim"):
         assert getattr(plus.model, field) == getattr(paper.model, field), field
     assert (plus.train.weight_decay, plus.train.batch_size) == (paper.train.weight_decay, paper.train.batch_size)
-    assert (paper.model.gamma_stab, paper.model.ensemble, paper.model.reencode_every) == (0.0, "none", 0)
+    assert (paper.model.gamma_stab, paper.model.ensemble, paper.model.reencode_every) == (0.0, "none", None)
 
 
 def test_several_training_trajectories_train_on_all_of_them(compose):
     one = compose(["train.seeds=1", "model.hidden=8"])
     three = compose(["train.seeds=1", "model.hidden=8", "data.train_trajectories=3"])
-    ds1, ds3 = experiment.build_dataset(one), experiment.build_dataset(three)
-    s1, s3 = experiment.step_config(one, ds1), experiment.step_config(three, ds3)
+    ds1, ds3 = run_lib.build_dataset(one), run_lib.build_dataset(three)
+    s1, s3 = run_lib.step_config(one, ds1), run_lib.step_config(three, ds3)
     assert (s1.num_blocks, s3.num_blocks) == (1, 3)  # one batch of 32 windows per trajectory per epoch
     bound = max(float(np.abs(u).max()) for _, u in ds3.train_trajectories)
     assert s3.weights.u_bound == bound and bound <= 0.15

@@ -8,7 +8,7 @@ import pytest
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
-from tcblran_jax import experiment
+from tcblran_jax import run as run_lib
 from tcblran_jax.systems import random_control, simulate, vdp
 
 from tests.helpers import SMALL, cli
@@ -52,7 +52,7 @@ def test_reproduce_reuses_finished_runs(grid):
 def test_predict_round_trips_the_runs_own_test_set(grid, tmp_path):
     run_dir = grid / "runs" / "pendulum_20db_tcblran"
     results = json.loads((run_dir / "results.json").read_text())
-    dataset = experiment.build_dataset(config_lib.to_config(results["config"]))
+    dataset = run_lib.build_dataset(config_lib.to_config(results["config"]))
     np.savez(tmp_path / "in.npz", y0=dataset.eval_y[:, 0], u=dataset.eval_u)
     proc = cli("experiments.predict", f"run_dir={run_dir}", f"input={tmp_path / 'in.npz'}",
                f"output={tmp_path / 'out.npz'}")
@@ -88,7 +88,7 @@ def test_from_file_trains_and_evaluates_on_the_files_test_arrays(tmp_path):
     np.savez(path, y=x, u=u, dt=0.1, test_y0=ics, test_u=tu, test_y=tx)
     out = tmp_path / "run"
     proc = cli("experiments.run", "system=from_file", f"data.path={path}", *SMALL, "train.epochs=20",
-               "train.batch_size=32", "model.k_m=8", f"out_dir={out}")
+               "train.batch_size=32", "model.k_m=8", f"run.out_dir={out}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
     assert results["data"]["obs_dim"] == 2 and results["data"]["n_train"] == 200
@@ -122,8 +122,8 @@ def test_data_seed_report_reads_the_grid(grid, tmp_path):
     results = json.loads((grid / "runs" / "pendulum_20db_tcblran" / "results.json").read_text())
     assert row["test"]["mean"] == results["evaluation"]["summary"]["mean"]
     # the validation median, recomputed here from the run's own predictions on the validation split
-    spec, params, scaler, _ = experiment.load_run(str(grid / "runs" / "pendulum_20db_tcblran"))
-    val = experiment.build_dataset(config_lib.to_config(results["config"]), split="validation")
+    spec, params, scaler, _ = run_lib.load_run(str(grid / "runs" / "pendulum_20db_tcblran"))
+    val = run_lib.build_dataset(config_lib.to_config(results["config"]), split="validation")
     y_hat = eval_lib.predict(spec, params, scaler, val.eval_y[:, 0], val.eval_u)
     errors, _ = eval_lib.trajectory_errors(y_hat, val.eval_y[None], val.state_basis)
     kept = ~np.array([s["diverged"] for s in results["evaluation"]["per_seed"]])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tcblran_jax import plots
+from tcblran_studies import plots
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SYSTEMS = ("pendulum", "vdp", "duffing")

@@ -11,10 +11,11 @@ import numpy as np
 import optax
 import pytest
 
+from tcblran_jax import windows as windows_lib
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
-from tcblran_jax import experiment
+from tcblran_jax import run as run_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax import train as train_lib
@@ -39,7 +40,7 @@ def _windows(horizon=WEIGHTS.horizon):
     y = np.stack([np.sin(t), np.cos(1.3 * t), 0.5 * np.sin(0.7 * t + 1), 0.2 * t / t.max()], axis=1)
     u = 0.15 * np.sin(2.1 * t[:-1])[:, None]
     y = data_lib.Scaler.fit(y).scale(y)
-    return train_lib.windows_to_device(data_lib.training_windows(y, u, horizon), horizon)
+    return train_lib.windows_to_device(windows_lib.training_windows(y, u, horizon), horizon)
 
 
 WINDOWS = _windows()
@@ -107,16 +108,16 @@ def test_settings_differing_in_traced_values_share_one_executable(state3):
     assert train_lib.run_chunk._cache_size() == size, "a change of traced values compiled again"
     # the same two epochs, written out step by step with the other config's constants
     st = _seed(_copy(state3), 0)
-    key = jax.random.wrap_key_data(st["shuffle_key"])
-    params, opt_state = st["params"], other.optimizer.init(st["params"])
+    key = jax.random.wrap_key_data(st.shuffle_key)
+    params, opt_state = st.params, other.optimizer.init(st.params)
     for epoch in range(2):
         for block in np.asarray(jax.random.permutation(jax.random.fold_in(key, epoch), 4)):
-            batch = {k: v[4 * block : 4 * block + 4] for k, v in WINDOWS.items()}
+            batch = jax.tree.map(lambda v: v[4 * block : 4 * block + 4], WINDOWS)
             weights = other.weights if epoch >= 1 else dataclasses.replace(other.weights, gamma_tc=0.0)
             grads = jax.grad(lambda p: losses_lib.total_loss(SPEC, p, batch, weights)[0])(params)
             updates, opt_state = other.optimizer.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
-    for got, want in zip(jax.tree.leaves(_seed(out["params"], 0)), jax.tree.leaves(params)):
+    for got, want in zip(jax.tree.leaves(_seed(out.params, 0)), jax.tree.leaves(params)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=1e-7)
 
 
@@ -142,38 +143,38 @@ def test_vmapped_seeds_equal_separate_runs(state3):
     for s in range(3):
         one = train_lib.init_seeds(init_keys[s : s + 1], shuffle_keys[s : s + 1], cfg=CFG)
         # the same initial state as seed s of the stacked run
-        for a, b in zip(jax.tree.leaves(_host(one["params"])), jax.tree.leaves(state3["params"])):
+        for a, b in zip(jax.tree.leaves(_host(one.params)), jax.tree.leaves(state3.params)):
             np.testing.assert_array_equal(a[0], b[s])
         out1, metrics1 = train_lib.run_epochs_seeds(one, WINDOWS, jnp.int32(0), cfg=CFG, num_epochs=epochs)
-        for a, b in zip(jax.tree.leaves(_host(out1["params"])), jax.tree.leaves(out3["params"])):
+        for a, b in zip(jax.tree.leaves(_host(out1.params)), jax.tree.leaves(out3.params)):
             np.testing.assert_allclose(a[0], b[s], rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np.asarray(metrics1["loss"])[0], np.asarray(metrics3["loss"])[s], rtol=1e-5)
     # the seeds are different models, and training changed them
-    a = out3["params"]["A"]
+    a = out3.params["A"]
     assert np.max(np.abs(a[0] - a[1])) > 1e-3
-    assert np.max(np.abs(a - state3["params"]["A"])) > 1e-4
+    assert np.max(np.abs(a - state3.params["A"])) > 1e-4
 
 
 def test_short_run_reduces_every_seeds_loss(compose):
     cfg = config_lib.validate(compose(["system=pendulum", "model.hidden=32", "train.epochs=30", "train.seeds=2"]))
-    dataset = experiment.build_dataset(cfg)
-    step_cfg = experiment.step_config(cfg, dataset)
+    dataset = run_lib.build_dataset(cfg)
+    step_cfg = run_lib.step_config(cfg, dataset)
     assert step_cfg.num_blocks == 1 and step_cfg.batch_size == 32  # N_train = M = 32: one batch per epoch
     horizon = step_cfg.weights.horizon
     windows = train_lib.windows_to_device(
-        data_lib.training_windows(dataset.y_train_scaled, dataset.u_train, horizon), horizon)
+        windows_lib.training_windows(dataset.y_train_scaled, dataset.u_train, horizon), horizon)
     init_keys, shuffle_keys = train_lib.seed_keys(cfg.train.seed, cfg.train.seeds)
     state = train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg)
-    params0 = _host(state["params"])
+    params0 = _host(state.params)
     state, metrics = train_lib.run_epochs_seeds(state, windows, jnp.int32(0), cfg=step_cfg, num_epochs=30)
     loss = np.asarray(metrics["loss"])
     assert loss.shape == (2, 30)
-    assert not np.any(np.asarray(state["diverged"]))
+    assert not np.any(np.asarray(state.diverged))
     # independently of the logged metrics: the full-window loss before vs after, per seed
     full = jax.jit(lambda p: losses_lib.total_loss(step_cfg.spec, p, windows, step_cfg.weights)[0])
     for s in range(2):
         before = float(full(_seed(params0, s)))
-        after = float(full(jax.tree.map(lambda x: x[s], state["params"])))
+        after = float(full(jax.tree.map(lambda x: x[s], state.params)))
         assert after < 0.7 * before, f"seed {s}: loss {before:.4g} -> {after:.4g}"
         assert loss[s, -1] < loss[s, 0]
 
@@ -184,7 +185,7 @@ def test_short_run_reduces_every_seeds_loss(compose):
 def test_checkpoint_save_restore_is_exact(state3, tmp_path):
     ckpts = ckpt_lib.Checkpoints(str(tmp_path / "ck"))
     assert ckpts.latest_epoch() is None
-    state = _host(state3)
+    state = _host(state3)._asdict()
     ckpts.save(10, state, {"epoch": 10, "fingerprint": "abc123"})
     # a different state at a later epoch, so restore(10) must pick the right one
     later = jax.tree.map(lambda x: x + 1 if x.dtype.kind == "f" else x, state)
@@ -206,8 +207,8 @@ def test_checkpoint_save_restore_is_exact(state3, tmp_path):
     reopened.close()
 
     # training resumes from the restored state exactly as from the original
-    a, _ = train_lib.run_epochs_seeds(_copy(state), WINDOWS, jnp.int32(0), cfg=CFG, num_epochs=3)
-    b, _ = train_lib.run_epochs_seeds(jax.tree.map(jnp.asarray, restored), WINDOWS, jnp.int32(0), cfg=CFG, num_epochs=3)
+    a, _ = train_lib.run_epochs_seeds(_copy(state3), WINDOWS, jnp.int32(0), cfg=CFG, num_epochs=3)
+    b, _ = train_lib.run_epochs_seeds(train_lib.TrainState(**jax.tree.map(jnp.asarray, restored)), WINDOWS, jnp.int32(0), cfg=CFG, num_epochs=3)
     for x, y in zip(jax.tree.leaves(_host(a)), jax.tree.leaves(_host(b))):
         np.testing.assert_array_equal(x, y)
 
@@ -289,10 +290,10 @@ def test_gradient_is_clipped_by_global_norm():
 def _inject(state, seed, how):
     state = _host(state)
     if how == "nan_update":  # a NaN in the optimiser moments: the next update makes NaN parameters
-        mu = state["opt_state"][1][0].mu
+        mu = state.opt_state[1][0].mu
         mu["A"][seed] = np.nan
     elif how == "overflow":  # finite parameters whose rollout overflows: a non-finite loss
-        state["params"]["A"][seed] *= 1e30
+        state.params["A"][seed] *= 1e30
     return state
 
 
@@ -302,24 +303,24 @@ def test_divergence_is_contained_to_its_seed(state3, how):
     clean, clean_metrics = train_lib.run_epochs_seeds(_copy(state3), WINDOWS, jnp.int32(first_epoch), cfg=CFG,
                                                       num_epochs=epochs)
     clean = _host(clean)
-    assert not clean["diverged"].any()
-    np.testing.assert_array_equal(clean["diverged_epoch"], [-1, -1, -1])
+    assert not clean.diverged.any()
+    np.testing.assert_array_equal(clean.diverged_epoch, [-1, -1, -1])
 
     injected = _inject(state3, 1, how)
-    before = _host(injected["params"])
+    before = _host(injected.params)
     out, metrics = train_lib.run_epochs_seeds(jax.tree.map(jnp.asarray, injected), WINDOWS, jnp.int32(first_epoch),
                                               cfg=CFG, num_epochs=epochs)
     out = _host(out)
-    np.testing.assert_array_equal(out["diverged"], [False, True, False])
-    np.testing.assert_array_equal(out["diverged_epoch"], [-1, first_epoch, -1])
+    np.testing.assert_array_equal(out.diverged, [False, True, False])
+    np.testing.assert_array_equal(out.diverged_epoch, [-1, first_epoch, -1])
     # the diverged seed holds its last finite parameters
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(out["params"])[0], jax.tree.leaves(before)):
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(out.params)[0], jax.tree.leaves(before)):
         assert np.all(np.isfinite(a[1])), path
         np.testing.assert_array_equal(a[1], b[1], err_msg=str(path))
     # the other seeds are bit-identical to the run without the injection
-    for a, b in zip(jax.tree.leaves(out["params"]), jax.tree.leaves(clean["params"])):
+    for a, b in zip(jax.tree.leaves(out.params), jax.tree.leaves(clean.params)):
         np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]])
-    for a, b in zip(jax.tree.leaves(out["opt_state"]), jax.tree.leaves(clean["opt_state"])):
+    for a, b in zip(jax.tree.leaves(out.opt_state), jax.tree.leaves(clean.opt_state)):
         np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]])
     np.testing.assert_array_equal(np.asarray(metrics["loss"])[[0, 2]], np.asarray(clean_metrics["loss"])[[0, 2]])
 
@@ -327,7 +328,7 @@ def test_divergence_is_contained_to_its_seed(state3, how):
     later, _ = train_lib.run_epochs_seeds(jax.tree.map(jnp.asarray, out), WINDOWS, jnp.int32(first_epoch + epochs),
                                           cfg=CFG, num_epochs=epochs)
     later = _host(later)
-    np.testing.assert_array_equal(later["diverged_epoch"], [-1, first_epoch, -1])
-    for a, b in zip(jax.tree.leaves(later["params"]), jax.tree.leaves(before)):
+    np.testing.assert_array_equal(later.diverged_epoch, [-1, first_epoch, -1])
+    for a, b in zip(jax.tree.leaves(later.params), jax.tree.leaves(before)):
         np.testing.assert_array_equal(a[1], b[1])
-    assert np.max(np.abs(later["params"]["A"][0] - out["params"]["A"][0])) > 0  # seed 0 trains on
+    assert np.max(np.abs(later.params["A"][0] - out.params["A"][0])) > 0  # seed 0 trains on

@@ -12,13 +12,13 @@ import numpy as np
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
-from tcblran_jax import experiment
+from tcblran_jax import run as run_lib
 
-REENCODE = (0, 1, 2, 5, 10, 25)
+REENCODE = (None, 1, 2, 5, 10, 25)  # None: never (the paper)
 ENSEMBLES = ("none", "mean", "median")
 
 
-def predict_split(spec, params, dataset, reencode_every: int) -> np.ndarray:
+def predict_split(spec, params, dataset, reencode_every: int | None) -> np.ndarray:
     """The seeds' predictions `(S, N, K+1, n)` of a dataset's evaluation trajectories."""
     return eval_lib.predict(spec, params, dataset.scaler, dataset.eval_y[:, 0], dataset.eval_u,
                             reencode_every=reencode_every)
@@ -50,10 +50,10 @@ def _score(errors: np.ndarray) -> dict:
 
 def ablate_run(run_dir: str) -> dict:
     """Validation scores of every option for one run, the chosen option, and its test score."""
-    spec, params, _, results = experiment.load_run(run_dir)
+    spec, params, _, results = run_lib.load_run(run_dir)
     cfg = config_lib.to_config(results["config"])
     diverged = diverged_seeds(results)
-    validation = experiment.build_dataset(cfg, split="validation")
+    validation = run_lib.build_dataset(cfg, split="validation")
     options = {}
     for r in REENCODE:
         y_hat = predict_split(spec, params, validation, r)  # one rollout per r serves every ensemble choice
@@ -62,7 +62,7 @@ def ablate_run(run_dir: str) -> dict:
                                                 "validation": _score(option_errors(y_hat, diverged, validation, how))}
     rank = lambda k: (options[k]["validation"]["median"] is None, options[k]["validation"]["median"] or 0.0)
     chosen = min(options, key=rank)
-    test = experiment.build_dataset(cfg, split="test")
+    test = run_lib.build_dataset(cfg, split="test")
     pick = options[chosen]
     paper = "r=inf,none"
     return {
@@ -71,7 +71,7 @@ def ablate_run(run_dir: str) -> dict:
         "test": {
             "chosen": _score(option_errors(predict_split(spec, params, test, pick["reencode_every"]), diverged, test,
                                            pick["ensemble"])),
-            "paper": _score(option_errors(predict_split(spec, params, test, 0), diverged, test, "none")),
+            "paper": _score(option_errors(predict_split(spec, params, test, None), diverged, test, "none")),
         },
         "paper_option": paper,
     }

@@ -237,3 +237,10 @@ def trajectory_plot(t, x_true, x_pred, path_stem, *, labels=("position", "veloci
                     title: str | None = None) -> list[Path]:
     """Prediction vs. truth for one IC; `x_pred` is (K, d) or `{model: (K, d)}`; returns the paths."""
     return _save_and_close(trajectory_figure(t, x_true, x_pred, labels=labels, title=title), path_stem)
+
+
+def run_error_vs_time(results: dict, path_stem) -> list[Path]:
+    """A finished run's own error-vs-time figure, from its `results.json` contents."""
+    name, system = results["config"]["model"]["name"], results["data"]["system"]
+    return error_vs_time({name: results["evaluation"]["error_vs_time"]}, results["data"]["dt"], path_stem,
+                         title=f"{system}: error vs time")

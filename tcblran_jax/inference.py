@@ -8,9 +8,10 @@ import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import evaluate as eval_lib
-from tcblran_jax import experiment
+from tcblran_jax import run as run_lib
 from tcblran_jax.config import ConfigError
-from tcblran_jax.data import DataError, _numeric, read_npz, validate_rollout_inputs
+from tcblran_jax.data import DataError
+from tcblran_jax.files import numeric, read_npz, validate_rollout_inputs
 
 _KEYS = ("run_dir", "input", "output")
 
@@ -35,13 +36,13 @@ def load_inputs(path: str, obs_dim: int, input_dim: int) -> tuple[np.ndarray, np
     for k in ("y0", "u"):
         if k not in arrays:
             raise DataError(f"input: missing array {k!r}; need y0 (N, n) and u (N, K, m)")
-    y0, u = _numeric("y0", arrays["y0"]), _numeric("u", arrays["u"])
+    y0, u = numeric("y0", arrays["y0"]), numeric("u", arrays["u"])
     validate_rollout_inputs(y0, u, obs_dim, input_dim)
     return y0, u
 
 
 def run(args: dict) -> dict:
-    spec, params, scaler, results = experiment.load_run(args["run_dir"])
+    spec, params, scaler, results = run_lib.load_run(args["run_dir"])
     y0, u = load_inputs(args["input"], spec.obs_dim, spec.input_dim)
     y = eval_lib.predict(spec, params, scaler, y0, u, reencode_every=results["config"]["model"]["reencode_every"])
     diverged = {d["seed"] for d in results["diverged"]}

@@ -1,9 +1,9 @@
 """Benchmarks of the training core and the paper grid: step times, compile, data, evaluation, memory.
 
 `python -m experiments.benchmark [--quick] [--json PATH]` runs `main`. Every number comes from the
-real code paths: settings composed from `conf/` by Hydra, data from `experiment.build_dataset`,
-the compiled `train.run_chunk` placed and configured as `experiment.train` does, and
-`experiment.train_and_evaluate` itself for the numbers "inside the real training loop".
+real code paths: settings composed from `conf/` by Hydra, data from `run_lib.build_dataset`,
+the compiled `train.run_chunk` placed and configured as `run_lib.train` does, and
+`run_lib.train_and_evaluate` itself for the numbers "inside the real training loop".
 """
 
 from __future__ import annotations
@@ -26,17 +26,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tcblran_jax import devices as devices_lib
+from tcblran_jax import windows as windows_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax import evaluate as eval_lib
-from tcblran_jax import experiment
+from tcblran_jax import run as run_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
-from tcblran_jax import report
-from tcblran_jax.benchmark_report import format_report
+from tcblran_studies import report
+from tcblran_bench.report import format_report
 from tcblran_jax import train as train_lib
 from tcblran_jax.cli import refuse_bad_input
-from tcblran_jax.instruments import (compile_clock, cpu_meter, machine_info, read_text, reset_peak_rss, rss_mb, run_log,
+from tcblran_bench.instruments import (compile_clock, cpu_meter, machine_info, read_text, reset_peak_rss, rss_mb, run_log,
                                      spy, status_mb, timed)
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), os.pardir))
@@ -62,8 +64,8 @@ class Plan:
     """How much to measure: seed counts, batchings, chunk length, how many timed steps and calls."""
 
     seeds: tuple[int, ...] = (1, 2, 5, 10, 20)
-    batchings: tuple[str | None, ...] = (None,)  # None: the real loop's choice (train.batching or the default)
-    chunk_epochs: int | None = None  # None: the config's train.log_every (the real loop's chunk)
+    batchings: tuple[str | None, ...] = (None,)  # None: the real loop's choice (run.batching or the default)
+    chunk_epochs: int | None = None  # None: the config's run.log_every (the real loop's chunk)
     min_steps: int = 200
     min_calls: int = 5
     warmup_calls: int = 1
@@ -82,7 +84,7 @@ class Setting:
     cfg: config_lib.Config
     dataset: data_lib.Dataset
     step_cfg: train_lib.StepConfig
-    windows: data_lib.Windows | None  # None: not for training (a grid cell's evaluation only)
+    windows: windows_lib.Windows | None  # None: not for training (a grid cell's evaluation only)
 
 
 # ---------------------------------------------------------------- settings
@@ -111,20 +113,20 @@ def with_epochs(cfg: config_lib.Config, epochs: int) -> config_lib.Config:
 
 
 def train_epochs(cfg: config_lib.Config, steps_per_epoch: int) -> int:
-    """The epochs `experiment.train` runs for `cfg` (`train.epochs`, or `train.steps` in epochs)."""
+    """The epochs `run_lib.train` runs for `cfg` (`train.epochs`, or `train.steps` in epochs)."""
     if hasattr(experiment, "num_epochs"):
-        return experiment.num_epochs(cfg, steps_per_epoch)
+        return run_lib.num_epochs(cfg, steps_per_epoch)
     return cfg.train.epochs
 
 
 def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
     """The setting of `cfg`, and its dataset's build time on a cold (first) and a warm call."""
     jax.clear_caches()  # the first call pays the simulator's compile, as in a fresh process
-    dataset, first = timed(experiment.build_dataset, cfg)
-    _, second = timed(experiment.build_dataset, cfg)
-    step_cfg = experiment.step_config(cfg, dataset)
+    dataset, first = timed(run_lib.build_dataset, cfg)
+    _, second = timed(run_lib.build_dataset, cfg)
+    step_cfg = run_lib.step_config(cfg, dataset)
     horizon = step_cfg.weights.horizon
-    windows = data_lib.dataset_windows(dataset, horizon, cfg.train.batch_size)
+    windows = windows_lib.dataset_windows(dataset, horizon, cfg.train.batch_size)
     return Setting(name, cfg, dataset, step_cfg, windows), {"first_s": first, "second_s": second}
 
 
@@ -158,24 +160,24 @@ class Placed:
 
 
 def chunk_options(setting: Setting, mesh, batching: str | None = None) -> dict:
-    """The static options `experiment.train` gives the chunk: the seed mesh, and the seed
-    batching (`batching`, else `train.batching`, else `train.default_batching`)."""
-    default = train_lib.default_batching(setting.step_cfg)
-    return {"mesh": mesh, "batching": batching or setting.cfg.train.batching or default}
+    """The static options `run_lib.train` gives the chunk: the seed mesh, and the seed
+    batching (`batching`, else `run.batching`, else `train.default_batching`)."""
+    default = devices_lib.default_batching(setting.step_cfg)
+    return {"mesh": mesh, "batching": batching or setting.cfg.run.batching or default}
 
 
 def place(setting: Setting, host_state: dict, batching: str | None = None) -> Placed:
-    """Stacked host states and the windows sharded exactly as `experiment.train` shards them."""
+    """Stacked host states and the windows sharded exactly as `run_lib.train` shards them."""
     horizon = setting.step_cfg.weights.horizon
     count = jax.tree.leaves(host_state)[0].shape[0]
-    mesh = train_lib.seed_mesh(count, setting.cfg.train.devices)
-    windows = train_lib.replicate(train_lib.windows_to_device(setting.windows, horizon), mesh)
-    state = train_lib.shard_seeds(jax.tree.map(jnp.asarray, host_state), mesh)
+    mesh = devices_lib.seed_mesh(count, setting.cfg.run.devices)
+    windows = devices_lib.replicate(train_lib.windows_to_device(setting.windows, horizon), mesh)
+    state = devices_lib.shard_seeds(jax.tree.map(jnp.asarray, host_state), mesh)
     return Placed(state, windows, mesh, chunk_options(setting, mesh, batching))
 
 
 def compile_chunk(step_cfg: train_lib.StepConfig, placed: Placed, num_epochs: int):
-    """The compiled chunk of `num_epochs` epochs as `experiment.train` compiles it, cold (the
+    """The compiled chunk of `num_epochs` epochs as `run_lib.train` compiles it, cold (the
     in-memory caches cleared; `experiments.benchmark` switches the persistent cache off), with its
     lowering and compile wall times; called as `chunk(state, windows, epoch)`."""
     jax.clear_caches()
@@ -241,7 +243,7 @@ def _stats_ms(per_call_s: list[float], steps_per_call: int) -> dict:
 
 def chunk_shape(setting: Setting, plan: Plan) -> tuple[int, int, int]:
     """`(epochs per call, steps per call, timed calls)` for the step-time measurement."""
-    num_epochs = plan.chunk_epochs or setting.cfg.train.log_every
+    num_epochs = plan.chunk_epochs or setting.cfg.run.log_every
     steps_per_call = num_epochs * setting.step_cfg.num_blocks
     calls = max(plan.min_calls, math.ceil(plan.min_steps / steps_per_call))
     return num_epochs, steps_per_call, calls
@@ -274,7 +276,7 @@ def step_gflop(setting: Setting) -> float:
     latent scan's body is counted once: an undercount of well under 1 %)."""
     cfg = setting.step_cfg
     params = model_lib.init_params(cfg.spec, jax.random.key(0))
-    batch = {k: v[: cfg.batch_size] for k, v in train_lib.windows_to_device(setting.windows, cfg.weights.horizon).items()}
+    batch = jax.tree.map(lambda v: v[: cfg.batch_size], train_lib.windows_to_device(setting.windows, cfg.weights.horizon))
     grad = jax.jit(jax.value_and_grad(lambda p: losses_lib.total_loss(cfg.spec, p, batch, cfg.weights)[0]))
     cost = grad.lower(params).compile().cost_analysis()
     return float((cost[0] if isinstance(cost, list) else cost)["flops"]) / 1e9
@@ -308,13 +310,13 @@ def checkpoint_seconds(state, repeats: int = 3) -> float:
 
 
 def loop_counts(t: config_lib.TrainConfig, epochs: int) -> dict:
-    """How many chunks (compiled calls) and checkpoints `experiment.train` makes over `epochs` from 0."""
-    ends = [min(e + t.log_every, epochs) for e in range(0, epochs, t.log_every)]
-    return {"chunks": len(ends), "checkpoints": sum(e % t.checkpoint_every == 0 or e == epochs for e in ends)}
+    """How many chunks (compiled calls) and checkpoints `run_lib.train` makes over `epochs` from 0."""
+    ends = [min(e + r.log_every, epochs) for e in range(0, epochs, r.log_every)]
+    return {"chunks": len(ends), "checkpoints": sum(e % r.checkpoint_every == 0 or e == epochs for e in ends)}
 
 
 def real_run(setting: Setting, plan: Plan) -> dict:
-    """`experiment.train_and_evaluate` of the setting, cold, with its `experiment.train` call timed.
+    """`run_lib.train_and_evaluate` of the setting, cold, with its `run_lib.train` call timed.
 
     The train call's wall splits into the train-step compile and the train time (its own timing
     dict), other JAX compiles inside it (state init, transfers: JAX's compile events), and the
@@ -325,10 +327,10 @@ def real_run(setting: Setting, plan: Plan) -> dict:
     jax.clear_caches()  # compile cold, as in a fresh process
     with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp, run_log(os.path.join(tmp, "run.log")):
         with compile_clock() as events, spy(experiment, "train") as spans:
-            _, total = timed(experiment.train_and_evaluate, cfg, tmp)
-        timing = json.loads(read_text(os.path.join(tmp, experiment.TIMING)))
+            _, total = timed(run_lib.train_and_evaluate, cfg, tmp)
+        timing = json.loads(read_text(os.path.join(tmp, run_lib.TIMING)))
     if len(spans) != 1:
-        raise RuntimeError(f"experiment.train_and_evaluate called experiment.train {len(spans)} times, expected once")
+        raise RuntimeError(f"run_lib.train_and_evaluate called run_lib.train {len(spans)} times, expected once")
     (t0, t1), = spans
     spe = timing.get("steps_per_epoch", setting.step_cfg.num_blocks)
     epochs = train_epochs(cfg, spe)
@@ -409,8 +411,8 @@ def grid_cell(system: str, noise: str, model: str, overrides) -> dict:
     as scoring trained ones, without training or compiling the state init for every cell.
     """
     cfg = compose([f"system={system}", f"noise={noise}", f"model={model}", *overrides])
-    dataset, data_s = timed(experiment.build_dataset, cfg)
-    step_cfg = experiment.step_config(cfg, dataset)
+    dataset, data_s = timed(run_lib.build_dataset, cfg)
+    step_cfg = run_lib.step_config(cfg, dataset)
     setting = Setting(f"{system}_{noise}_{model}", cfg, dataset, step_cfg, None)
     params = model_lib.init_params(step_cfg.spec, jax.random.key(cfg.train.seed))  # eager: no per-cell compile
     stacked = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], cfg.train.seeds, axis=0), params)
@@ -468,10 +470,10 @@ def cache_probe(overrides, epochs: int) -> dict:
         env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(tmp, "cache"))
         for label in ("cold", "warm"):
             run_dir = os.path.join(tmp, label)
-            command = [sys.executable, "-m", "experiments.run", f"out_dir={run_dir}", f"train.epochs={epochs}",
-                       f"train.log_every={epochs}", *overrides]
+            command = [sys.executable, "-m", "experiments.run", f"run.out_dir={run_dir}", f"train.epochs={epochs}",
+                       f"run.log_every={epochs}", *overrides]
             subprocess.run(command, cwd=REPO, env=env, check=True, capture_output=True)
-            timing = json.loads(read_text(os.path.join(run_dir, experiment.TIMING)))
+            timing = json.loads(read_text(os.path.join(run_dir, run_lib.TIMING)))
             out[label] = {"compile_s": timing["compile_s"], "init_s": timing["init_s"]}
     return out
 
@@ -482,7 +484,7 @@ def measure_grid(overrides) -> dict:
         command = [sys.executable, "-m", "experiments.reproduce", "--out", tmp, *overrides]
         with open(os.path.join(tmp, "reproduce.log"), "w") as log:
             proc, wall = timed(subprocess.run, command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-        paths = sorted(glob.glob(os.path.join(tmp, "runs", "*", experiment.TIMING)))
+        paths = sorted(glob.glob(os.path.join(tmp, "runs", "*", run_lib.TIMING)))
         timings = [json.loads(read_text(p)) for p in paths]
         tail = read_text(os.path.join(tmp, "reproduce.log"))[-2000:] if proc.returncode else ""
     sums = {k: sum(t.get(k, 0.0) for t in timings) for k in ("data_s", "compile_s", "train_s", "eval_s", "peers_s")}
@@ -501,7 +503,7 @@ def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -
     setting, _ = prepare(name, compose([*SETTINGS[name], *overrides]))
     after_data, data_peak = status_mb("VmRSS"), rss_mb()
     reset = reset_peak_rss()
-    num_epochs = num_epochs or setting.cfg.train.log_every
+    num_epochs = num_epochs or setting.cfg.run.log_every
     placed = place(setting, init_host(setting, num_seeds))
     compiled, compile_times = compile_chunk(setting.step_cfg, placed, num_epochs)
     state = placed.state
@@ -519,7 +521,7 @@ def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -
 
 def memory_subprocess(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
     """`memory_probe` in a fresh process (the same XLA_FLAGS), so its peak RSS is its own."""
-    code = ("import experiments, json, sys; from tcblran_jax import benchmark as b; "
+    code = ("import experiments, json, sys; from tcblran_bench import benchmark as b; "
             "print(json.dumps(b.memory_probe(*json.loads(sys.argv[1]))))")
     args = json.dumps([name, num_seeds, num_epochs, list(overrides)])
     proc = subprocess.run([sys.executable, "-c", code, args], cwd=REPO, capture_output=True, text=True)
@@ -577,7 +579,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     add("--settings", default=",".join(SETTINGS), help=f"comma list of {sorted(SETTINGS)}")
     add("--seeds", default=None, help="comma list of seed counts (default 1,2,5,10,20)")
     add("--batching", default=None, help="comma list of vmap, map (default: the real loop's choice)")
-    add("--chunk-epochs", type=int, default=None, help="epochs per timed call (default train.log_every)")
+    add("--chunk-epochs", type=int, default=None, help="epochs per timed call (default run.log_every)")
     add("--min-steps", type=int, default=None, help="timed steps per measurement at least (default 200)")
     add("--min-calls", type=int, default=None, help="timed calls per measurement at least (default 5)")
     add("--real-epochs", type=int, default=None, help="epochs of the real-loop run (default: the config's)")
@@ -638,7 +640,7 @@ def run(args: argparse.Namespace) -> dict:
         with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, one program vs a loop"):
             results["steps"][name] = measure_steps(settings[name], plan)
         if "real" not in skip:
-            with stage(results, f"{name}/real", "experiment.train_and_evaluate"):
+            with stage(results, f"{name}/real", "run_lib.train_and_evaluate"):
                 results["real"][name] = real_run(settings[name], plan)
     if "grid" not in skip:
         with stage(results, "grid", "data, evaluation and peers of every cell"):

@@ -19,10 +19,10 @@ import os
 
 import numpy as np
 
-from tcblran_jax import ablation
+from tcblran_studies import ablation
 from tcblran_jax import config as config_lib
-from tcblran_jax import experiment
-from tcblran_jax import report
+from tcblran_jax import run as run_lib
+from tcblran_studies import report
 
 PAPER_VARIANTS = ("blran", "tcblran")
 
@@ -53,11 +53,11 @@ def collect(grid_dirs) -> dict:
 
 def validation_scores(run_dir: str) -> dict:
     """Validation medians of the paper rollout per seed (`none`) and of the seed-median ensemble."""
-    spec, params, _, results = experiment.load_run(run_dir)
+    spec, params, _, results = run_lib.load_run(run_dir)
     cfg = config_lib.to_config(results["config"])
     diverged = ablation.diverged_seeds(results)
-    val = experiment.build_dataset(cfg, split="validation")
-    y_hat = ablation.predict_split(spec, params, val, reencode_every=0)
+    val = run_lib.build_dataset(cfg, split="validation")
+    y_hat = ablation.predict_split(spec, params, val, reencode_every=None)
     return {how: float(np.median(ablation.option_errors(y_hat, diverged, val, how))) for how in ("none", "median")}
 
 

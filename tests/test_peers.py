@@ -7,11 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from tcblran_jax.baselines import (
-    DEGREE_GRID,
+from tcblran_jax.peers import (
     PEERS,
-    RANK_GRID,
-    RIDGE_GRID,
     BilinearEDMDModel,
     DMDcModel,
     EDMDcModel,
@@ -25,7 +22,8 @@ from tcblran_jax.baselines import (
     n_dictionary_terms,
     predict,
 )
-from tcblran_jax.peer_cv import cross_validation_folds
+from tcblran_jax.peers.cv import cross_validation_folds
+from tcblran_jax.peers.fit import DEGREE_GRID, RANK_GRID, RIDGE_GRID
 
 
 def _rel_err(pred, true):

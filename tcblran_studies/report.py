@@ -118,7 +118,7 @@ def machine() -> dict:
 
 def figures(runs: dict, fig_dir: str) -> list[str]:
     """Box plots per system (paper Figs. 2, 4, 5), error vs time (Fig. 3), one trajectory per system."""
-    from tcblran_jax import plots
+    from tcblran_studies import plots
 
     written = []
     errors, peers = {}, {}
@@ -144,18 +144,19 @@ def _trajectory_figure(runs: dict, system: str, fig_dir: str) -> list[str]:
     """Prediction vs truth for the first evaluation IC, each model trained on clean data."""
     from tcblran_jax import config as config_lib
     from tcblran_jax import evaluate as eval_lib
-    from tcblran_jax import experiment, plots
+    from tcblran_jax import run as run_lib
+    from tcblran_studies import plots
 
     chosen = [(m, runs[(system, "clean", m)]) for m in MODELS if (system, "clean", m) in runs]
     if not chosen:
         return []
-    dataset = experiment.build_dataset(config_lib.to_config(chosen[0][1]["config"]))
+    dataset = run_lib.build_dataset(config_lib.to_config(chosen[0][1]["config"]))
     if dataset.eval_y is None:
         return []
     basis = dataset.state_basis
     preds = {}
     for model, r in chosen:
-        spec, params, scaler, _ = experiment.load_run(r["run_dir"])
+        spec, params, scaler, _ = run_lib.load_run(r["run_dir"])
         y_hat = eval_lib.predict(spec, params, scaler, dataset.eval_y[:1, 0], dataset.eval_u[:1],
                                  reencode_every=r["config"]["model"]["reencode_every"])
         kept = [s for s in range(y_hat.shape[0]) if not r["evaluation"]["per_seed"][s]["diverged"]] or [0]

@@ -41,7 +41,7 @@ def real_table(real: dict) -> str:
              r["rest_s"], r["checkpoints"], r["checkpoint_save_s"], r["train_ms_per_step"], r["all_in_ms_per_step"],
              r["loop_ms_per_step"], r["data_s"], r["eval_s"], r["peers_s"], r["results_s"], r["full_epoch_s"] * 1e3,
              r["full_all_in_ms_per_step"], r["full_run_s"], r["full_run_extrapolated"]] for n, r in real.items()]
-    return ("### real training loop (`experiment.train_and_evaluate`, its `experiment.train` call timed)\n\n"
+    return ("### real training loop (`run_lib.train_and_evaluate`, its `run_lib.train` call timed)\n\n"
             "train wall = step compile + train + other compiles (state init, transfers) + rest (checkpoints, "
             "metrics, logging); all-in ms/step = (train wall - step compile) / steps; no-compile ms/step = "
             "(train + rest) / steps; results = result files and figures; a shorter run is extrapolated to the "

@@ -1,0 +1,168 @@
+"""One run, end to end: config -> dataset -> training (with checkpoints) -> evaluation -> results.json.
+
+`results.json` holds only what the computation determines (bit-identical across a resume); wall
+times go to `timing.json`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+
+import jax
+import numpy as np
+from omegaconf import OmegaConf
+
+from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import config as config_lib
+from tcblran_jax import data as data_lib
+from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import files as files_lib
+from tcblran_jax import losses as losses_lib
+from tcblran_jax import model as model_lib
+from tcblran_jax import systems as systems_lib
+from tcblran_jax import train as train_lib
+from tcblran_jax import trainer as trainer_lib
+from tcblran_jax import windows as windows_lib
+
+log = logging.getLogger("tcblran_jax")
+logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
+
+RESULTS = "results.json"
+TIMING = "timing.json"
+CONFIG = "config.yaml"
+
+
+def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.Dataset:
+    """The dataset of a config (data seed `data.seed`), for `split` (default `data.split`)."""
+    s, d = cfg.system, cfg.data
+    key = jax.random.key(d.seed)
+    if s.name == "from_file":
+        return files_lib.file_dataset(
+            d.path, key=key, n_train=s.n_train, snr_db=cfg.noise.snr_db,
+            per_channel_scaling=d.per_channel_scaling, min_samples=max(cfg.model.k_m, cfg.model.k_tm) + 1,
+        )
+    system = systems_lib.make_system(s.name, s.params, s._target_)
+    if len(s.x0) != system.state_dim:
+        raise config_lib.ConfigError(f"system.x0 has {len(s.x0)} entries, system {system.name!r} has {system.state_dim} states")
+    return data_lib.simulated_dataset(
+        system, key=key, dt=s.dt, num_samples=s.num_samples, x0=s.x0, u_max=s.u_max, hold=s.hold,
+        n_train=s.n_train, lift_dim=s.lift_dim, snr_db=cfg.noise.snr_db,
+        per_channel_scaling=d.per_channel_scaling, num_eval=d.num_eval, eval_steps=d.eval_steps,
+        eval_ics=d.eval_ics, split=split or d.split, train_trajectories=d.train_trajectories,
+    )
+
+
+def _same_named(cls, source, **given):
+    """`cls(**given)` with every other field read from the same-named attribute of `source`."""
+    names = [f.name for f in dataclasses.fields(cls) if f.name not in given]
+    return cls(**{name: getattr(source, name) for name in names}, **given)
+
+
+def model_spec(cfg: config_lib.Config, dataset: data_lib.Dataset) -> model_lib.ModelSpec:
+    return _same_named(model_lib.ModelSpec, cfg.model, obs_dim=dataset.obs_dim, input_dim=dataset.input_dim,
+                       dt=dataset.dt)
+
+
+def loss_weights(cfg: config_lib.Config, dataset: data_lib.Dataset) -> losses_lib.LossWeights:
+    """The loss of `cfg.model`; the stability penalty checks inputs up to the data's largest |u|."""
+    u_bound = max(float(np.max(np.abs(u))) for _, u in dataset.train_trajectories)
+    return _same_named(losses_lib.LossWeights, cfg.model, u_bound=u_bound)
+
+
+def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.StepConfig:
+    n_train = dataset.y_train.shape[0]
+    config_lib.check_window(cfg, n_train, f"the {n_train} training samples of the data")
+    blocks = len(dataset.train_trajectories) * windows_lib.num_blocks(n_train, cfg.train.batch_size)
+    return _same_named(train_lib.StepConfig, cfg.train, spec=model_spec(cfg, dataset),
+                       weights=loss_weights(cfg, dataset), num_blocks=blocks, tc_start_epoch=cfg.model.tc_start_epoch,
+                       decay_epochs=tuple(cfg.train.decay_epochs))
+
+
+def fingerprint(cfg: config_lib.Config) -> str:
+    """A hash of the recorded config: everything that changes the numbers (not `run`)."""
+    return hashlib.sha256(json.dumps(config_lib.recorded(cfg), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def data_record(dataset: data_lib.Dataset) -> dict:
+    """What `results.json` says of the data (and what `load_run` needs to rebuild the model)."""
+    scaler = {"low": np.asarray(dataset.scaler.low).tolist(), "span": np.asarray(dataset.scaler.span).tolist()}
+    return dataset.info | {"n_train": int(dataset.y_train.shape[0]), "obs_dim": dataset.obs_dim,
+                           "input_dim": dataset.input_dim, "dt": dataset.dt, "scaler": scaler}
+
+
+def evaluation(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train_lib.TrainState) -> dict:
+    """The learned model's scores on the evaluation set, with the configured headline."""
+    out = eval_lib.evaluate(spec, state.params, dataset, state.diverged, reencode_every=cfg.model.reencode_every)
+    if cfg.model.ensemble != config_lib.Ensemble.none:  # the configured headline: one ensemble prediction per IC
+        out["headline"] = out["ensemble"][cfg.model.ensemble.value]["summary"]
+    return out
+
+
+def log_scores(cfg: config_lib.Config, dataset: data_lib.Dataset, results: dict) -> None:
+    nan = lambda v: float("nan") if v is None else v
+    summary = results["evaluation"].get("headline", results["evaluation"]["summary"])
+    log.info("%s error over %d ICs x %d seeds: mean %.4g median %.4g", dataset.info["split"],
+             dataset.eval_y.shape[0], cfg.train.seeds, nan(summary["mean"]), nan(summary["median"]))
+    for name, peer in results["peers"].items():
+        log.info("  peer %-21s mean %.4g median %.4g", name, nan(peer["summary"]["mean"]), nan(peer["summary"]["median"]))
+
+
+def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
+    """Run one configuration into `out_dir` and return (and write) its results."""
+    cfg = config_lib.validate(config_lib.to_config(cfg))
+    os.makedirs(out_dir, exist_ok=True)
+    ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    clock = trainer_lib.PhaseClock()
+    with clock.phase("data"):
+        dataset = build_dataset(cfg)
+    step_cfg = step_config(cfg, dataset)
+    fp = fingerprint(cfg)
+    state, train_info = trainer_lib.train(cfg, dataset, out_dir, step_cfg, fp, clock)
+    diverged = [{"seed": s, "epoch": int(state.diverged_epoch[s])} for s in range(cfg.train.seeds) if state.diverged[s]]
+    results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": data_record(dataset), "diverged": diverged}
+    if dataset.eval_y is not None:
+        with clock.phase("eval"):
+            results["evaluation"] = evaluation(cfg, dataset, step_cfg.spec, state)
+        with clock.phase("peers"):
+            results["peers"] = eval_lib.evaluate_peers(dataset, cfg.peers)
+        log_scores(cfg, dataset, results)
+    else:
+        log.info("the data file has no test arrays: no evaluation")
+    timing = clock.timing() | train_info | {"backend": jax.default_backend()}
+    ckpt_lib.write_json_atomic(os.path.join(out_dir, TIMING), timing)
+    ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)
+    return results
+
+
+def read_results(run_dir: str) -> dict:
+    """The `results.json` of a finished run; a folder without one is a `ConfigError`."""
+    path = os.path.join(run_dir, RESULTS)
+    if not os.path.isfile(path):
+        raise config_lib.ConfigError(f"run_dir={run_dir!r} holds no {RESULTS}: is it a finished run?")
+    with open(path) as f:
+        return json.load(f)
+
+
+def load_run(run_dir: str):
+    """A finished run's `(spec, stacked params, scaler, results)` from its results and last checkpoint."""
+    results = read_results(run_dir)
+    cfg = config_lib.to_config(results["config"])
+    info = results["data"]
+    shapes = data_lib.Dataset(  # only the shapes and dt matter for the model spec
+        y_train=np.zeros((info["n_train"], info["obs_dim"])), u_train=np.zeros((info["n_train"] - 1, info["input_dim"])),
+        scaler=data_lib.Scaler(np.asarray(info["scaler"]["low"]), np.asarray(info["scaler"]["span"])),
+        state_basis=np.eye(info["obs_dim"]), dt=info["dt"], eval_y=None, eval_u=None, info=info,
+    )
+    step_cfg = step_config(cfg, shapes)
+    like = trainer_lib.fresh_state(cfg, step_cfg)
+    ckpts = ckpt_lib.Checkpoints(os.path.join(run_dir, trainer_lib.CHECKPOINTS))
+    epoch = ckpts.latest_epoch()
+    if epoch is None:
+        raise config_lib.ConfigError(f"run_dir={run_dir!r} has no checkpoint")
+    state, _ = ckpts.restore(epoch, jax.tree.map(np.asarray, like)._asdict())
+    ckpts.close()
+    return step_cfg.spec, state["params"], shapes.scaler, results

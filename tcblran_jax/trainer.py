@@ -1,0 +1,224 @@
+"""The training loop: fresh or resumed state, compiled chunks of epochs, metrics lines, checkpoints.
+
+The trainer times its own phases (`PhaseClock`); `timing.json` and the benchmark read them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import config as config_lib
+from tcblran_jax import devices as devices_lib
+from tcblran_jax import train as train_lib
+from tcblran_jax import windows as windows_lib
+from tcblran_jax.data import Dataset
+
+log = logging.getLogger("tcblran_jax")
+
+METRICS = "metrics.jsonl"
+CHECKPOINTS = "checkpoints"
+
+
+@dataclasses.dataclass
+class PhaseClock:
+    """Wall seconds per named phase, summed over every time the phase ran."""
+
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+    last: float = 0.0  # seconds of the phase that ended last
+
+    @contextlib.contextmanager
+    def phase(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.last = time.perf_counter() - t0
+            self.seconds[name] = self.seconds.get(name, 0.0) + self.last
+
+    def trained(self) -> dict:
+        """The compile and train seconds so far, as recorded with a checkpoint."""
+        return {"compile_s": self.seconds.get("compile", 0.0), "train_s": self.seconds.get("train", 0.0)}
+
+    def add_trained(self, meta: dict) -> None:
+        """Count the compile and train seconds recorded with a checkpoint (a resume keeps them)."""
+        for name in ("compile", "train"):
+            self.seconds[name] = self.seconds.get(name, 0.0) + float(meta[f"{name}_s"])
+
+    def timing(self) -> dict:
+        """`{"<phase>_s": seconds}` for every phase."""
+        return {f"{name}_s": s for name, s in self.seconds.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """What one training run does: the step, its placement and its length."""
+
+    step_cfg: train_lib.StepConfig
+    mesh: jax.sharding.Mesh
+    batching: str
+    epochs: int
+    fingerprint: str
+    recorded_config: dict
+
+
+def num_epochs(cfg: config_lib.Config, steps_per_epoch: int) -> int:
+    """Training length in epochs: `train.epochs`, or `train.steps` optimiser steps rounded up to epochs."""
+    if cfg.train.steps is None:
+        return cfg.train.epochs
+    return -(-cfg.train.steps // steps_per_epoch)
+
+
+def plan(cfg: config_lib.Config, step_cfg: train_lib.StepConfig, fingerprint: str) -> Plan:
+    max_devices = cfg.run.devices
+    if step_cfg.spec.discretization == "expm" and jax.default_backend() == "cpu":
+        max_devices = 1  # batched LAPACK calls (expm's solve) hung when two host devices ran them at once
+    batching = cfg.run.batching or devices_lib.default_batching(step_cfg)
+    return Plan(step_cfg=step_cfg, mesh=devices_lib.seed_mesh(cfg.train.seeds, max_devices), batching=str(batching),
+                epochs=num_epochs(cfg, step_cfg.num_blocks), fingerprint=fingerprint,
+                recorded_config=config_lib.recorded(cfg))
+
+
+def device_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows:
+    """The scaled training windows of every trajectory, float32, replicated over the seed mesh."""
+    horizon, batch = plan.step_cfg.weights.horizon, plan.step_cfg.batch_size
+    windows = windows_lib.dataset_windows(dataset, horizon, batch)
+    return devices_lib.replicate(train_lib.windows_to_device(windows, horizon), plan.mesh)
+
+
+def fresh_state(cfg: config_lib.Config, step_cfg: train_lib.StepConfig) -> train_lib.TrainState:
+    init_keys, shuffle_keys = train_lib.seed_keys(cfg.train.seed, cfg.train.seeds)
+    return jax.block_until_ready(train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg))
+
+
+def restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like: train_lib.TrainState, out_dir: str):
+    """`(state, meta)` of the newest checkpoint that restores; a damaged one is set aside with a warning."""
+    for epoch in sorted(ckpts.all_epochs(), reverse=True):
+        try:
+            state, meta = ckpts.restore(epoch, like._asdict())
+            if int(meta["epoch"]) != epoch:
+                raise ValueError(f"its metadata says epoch {meta['epoch']}")
+            return train_lib.TrainState(**state), meta
+        except Exception as err:  # truncated or corrupted files
+            moved = ckpts.set_aside(epoch)
+            log.warning("checkpoint %d is unreadable (%s); moved to %s, trying an older one", epoch,
+                        (str(err).splitlines() or [type(err).__name__])[0][:200], moved)
+    raise config_lib.ConfigError(f"no readable checkpoint in {out_dir}/{CHECKPOINTS}; remove it to start afresh")
+
+
+def resume(cfg: config_lib.Config, plan: Plan, ckpts: ckpt_lib.Checkpoints, state, out_dir: str):
+    """`(state, start_epoch, meta)`: the latest readable checkpoint when resuming, else `state` at 0.
+
+    A folder with checkpoints needs `run.resume=true`, and its checkpoint the same fingerprint.
+    """
+    if ckpts.latest_epoch() is None:
+        return state, 0, None
+    if not cfg.run.resume:
+        raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass run.resume=true to continue it")
+    host_state, meta = restore_latest_readable(ckpts, jax.tree.map(np.asarray, state), out_dir)
+    if meta["fingerprint"] != plan.fingerprint:
+        raise config_lib.ConfigError(f"run.resume=true but {out_dir} was trained with a different config")
+    log.info("resumed from the checkpoint at epoch %d", int(meta["epoch"]))
+    return jax.tree.map(jnp.asarray, host_state), int(meta["epoch"]), meta
+
+
+def read_metrics(path: str, before_epoch: int) -> list[str]:
+    """Lines of an existing metrics file for epochs before `before_epoch` (a torn last line is dropped)."""
+    if not os.path.exists(path):
+        return []
+    lines = []
+    with open(path) as f:
+        for line in f:
+            try:
+                if json.loads(line)["epoch"] < before_epoch:
+                    lines.append(line.rstrip("\n"))
+            except (json.JSONDecodeError, KeyError):
+                continue
+    return lines
+
+
+def metric_lines(metrics: dict, first_epoch: int, step_cfg: train_lib.StepConfig) -> list[str]:
+    """One JSON line per epoch of a chunk's `(S, E)` metrics, with the epoch's learning rate."""
+    host = {k: np.asarray(v) for k, v in metrics.items()}
+    lines = []
+    for e in range(next(iter(host.values())).shape[1]):
+        epoch = first_epoch + e
+        row = {"epoch": epoch, "lr": step_cfg.learning_rate(epoch)}
+        row.update({k: [None if not math.isfinite(x) else float(x) for x in v[:, e]] for k, v in host.items()})
+        lines.append(json.dumps(row))
+    return lines
+
+
+def log_chunk(epoch: int, plan: Plan, metrics: dict, state, chunk_epochs: int, seconds: float) -> None:
+    loss = np.asarray(metrics["loss"][:, -1])
+    median = lambda k: float(np.nanmedian(np.asarray(metrics[k][:, -1])))
+    log.info(
+        "epoch %4d/%d  loss median %.4g [%.4g, %.4g]  id %.3g fwd %.3g tc %.3g  %.0f steps/s  diverged %d",
+        epoch, plan.epochs, np.nanmedian(loss), np.nanmin(loss), np.nanmax(loss),
+        median("loss/id"), median("loss/fwd"), median("loss/tc"),
+        chunk_epochs * plan.step_cfg.num_blocks / max(seconds, 1e-9), int(np.asarray(state.diverged).sum()),
+    )
+
+
+def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock):
+    """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`; the final state."""
+    lines = read_metrics(metrics_path, start)
+    compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
+    key, hyper = train_lib.compile_key(plan.step_cfg), train_lib.hyperparameters(plan.step_cfg)
+    epoch = start
+    while epoch < plan.epochs:
+        n = min(cfg.run.log_every, plan.epochs - epoch)
+        if n not in compiled:
+            with clock.phase("compile"):
+                compiled[n] = train_lib.run_chunk.lower(state, windows, jnp.int32(epoch), hyper, cfg=key, num_epochs=n,
+                                                        mesh=plan.mesh, batching=plan.batching).compile()
+        with clock.phase("train"):
+            state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper))
+        chunk_s = clock.last
+        with clock.phase("metrics"):
+            lines += metric_lines(metrics, epoch, plan.step_cfg)
+            ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
+        epoch += n
+        if epoch % cfg.run.checkpoint_every == 0 or epoch == plan.epochs:
+            with clock.phase("checkpoint"):
+                ckpts.save(epoch, state._asdict(), {"epoch": epoch, "fingerprint": plan.fingerprint,
+                                                    "config": plan.recorded_config} | clock.trained())
+        log_chunk(epoch, plan, metrics, state, n, chunk_s)
+    return state
+
+
+def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, step_cfg: train_lib.StepConfig,
+          fingerprint: str, clock: PhaseClock) -> tuple[train_lib.TrainState, dict]:
+    """Train `train.seeds` models as one program, checkpointing into `out_dir` and resuming from it.
+
+    Returns the stacked final state (host arrays) and how it ran (devices, steps per epoch, the
+    epoch it resumed at); `clock` gets the phases' seconds.
+    """
+    clock.seconds.setdefault("compile", 0.0)
+    clock.seconds.setdefault("train", 0.0)
+    with clock.phase("trainer"):
+        run_plan = plan(cfg, step_cfg, fingerprint)
+        windows = device_windows(dataset, run_plan)
+        with clock.phase("init"):
+            state = fresh_state(cfg, step_cfg)
+        ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, CHECKPOINTS))
+        with clock.phase("restore"):
+            state, start, meta = resume(cfg, run_plan, ckpts, state, out_dir)
+        if meta is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
+            clock.add_trained(meta)
+        state = devices_lib.shard_seeds(state, run_plan.mesh)
+        state = train_chunks(cfg, run_plan, state, windows, start, ckpts, os.path.join(out_dir, METRICS), clock)
+        ckpts.close()
+        host_state = jax.tree.map(np.asarray, state)
+    info = {"devices": int(run_plan.mesh.size), "steps_per_epoch": step_cfg.num_blocks}
+    return host_state, info | ({} if meta is None else {"resumed_at_epoch": start})

@@ -25,19 +25,19 @@ class ConfigError(ValueError):
     """A configuration that cannot run, naming the field and what is allowed."""
 
 
-class EvalICs(str, enum.Enum):
+class EvalICs(enum.StrEnum):
     """Where the evaluation initial conditions come from: the dataset's tail (the paper) or the fit window's."""
 
     dataset_tail = "dataset_tail"
     window_tail = "window_tail"
 
 
-class Split(str, enum.Enum):
+class Split(enum.StrEnum):
     test = "test"
     validation = "validation"
 
 
-class Ensemble(str, enum.Enum):
+class Ensemble(enum.StrEnum):
     """The headline prediction: each seed, or the seeds' mean or element-wise median."""
 
     none = "none"
@@ -45,7 +45,7 @@ class Ensemble(str, enum.Enum):
     median = "median"
 
 
-class Batching(str, enum.Enum):
+class Batching(enum.StrEnum):
     """Seeds on one device: batched by `vmap`, or one after another by `lax.map`."""
 
     vmap = "vmap"

@@ -130,7 +130,7 @@ def simulated_dataset(
     train_trajectories: int = 1,
 ) -> Dataset:
     """Simulate, lift, add noise, scale on the fit window, and build the evaluation set
-    (docs/method.md §2).
+    (docs/method.md §3-5).
 
     `train_trajectories > 1` adds trajectories of `n_train` samples (see `extra_trajectories`); the
     first trajectory and the evaluation sets are unchanged. `split` and `eval_ics` choose the
@@ -148,13 +148,7 @@ def simulated_dataset(
     variance = 0.0 if snr_db is None else noise_variance(y_clean, snr_db)
     extra = extra_trajectories(system, jax.random.fold_in(key, 7), x[:n_train], q, count=train_trajectories - 1,
                                dt=dt, inputs=inputs, variance=variance)
-    if split == "validation":
-        source = systems_lib.simulate(system, np.asarray(x0, np.float64), np.asarray(inputs(k_val, num_samples - 1)), dt)
-        k_eval = jax.random.fold_in(k_val, 1)
-    elif split == "test":
-        source = x
-    else:
-        raise DataError(f"split must be 'test' or 'validation', got {split!r}")
+    source, k_eval = split_source(system, split, x, k_eval, k_val, dt=dt, inputs=inputs)
     eval_x, eval_u = evaluation_set(system, source, k_eval, num_eval=num_eval, n_train=n_train, eval_ics=eval_ics,
                                     eval_steps=eval_steps, dt=dt, inputs=inputs)
     info = {"system": system.name, "noise_variance": variance, "snr_db": snr_db, "split": split,
@@ -162,6 +156,16 @@ def simulated_dataset(
     scaler = Scaler.fit(np.concatenate([y_train, *(y for y, _ in extra)]), per_channel_scaling)
     return Dataset(y_train=y_train, u_train=u_train, scaler=scaler, state_basis=q, dt=dt, eval_y=eval_x @ q.T,
                    eval_u=eval_u, info=info, extra_train=extra)
+
+
+def split_source(system, split: str, x, k_test, k_val, *, dt, inputs):
+    """The trajectory a split's initial conditions come from, and the key of their inputs: the
+    training trajectory `x` for `test`; for `validation`, a second one from `x[0]` under its own inputs."""
+    if split == "test":
+        return x, k_test
+    if split == "validation":
+        return systems_lib.simulate(system, x[0], np.asarray(inputs(k_val, x.shape[0] - 1)), dt), jax.random.fold_in(k_val, 1)
+    raise DataError(f"split must be 'test' or 'validation', got {split!r}")
 
 
 def evaluation_set(system, source_x, key, *, num_eval, n_train, eval_ics, eval_steps, dt, inputs):

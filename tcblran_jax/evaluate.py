@@ -1,4 +1,4 @@
-"""The paper's metric: time-averaged relative error in the original coordinates (SPEC section 5)."""
+"""The paper's metric: time-averaged relative error in the original coordinates (docs/method.md §10)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The tcBLRAN losses (SPEC section 3): identity, forward and temporal consistency, with masks."""
+"""The tcBLRAN losses (docs/method.md §7): identity, forward and temporal consistency, with masks."""
 
 from __future__ import annotations
 

@@ -45,7 +45,7 @@ class MLP(nn.Module):
         return x
 
 
-class Discretization(str, enum.Enum):
+class Discretization(enum.StrEnum):
     """The latent step: `euler` z' = (A + sum B_i u_i) z (the paper); `expm` z' = expm((A + sum B_i u_i) dt) z."""
 
     euler = "euler"

@@ -12,7 +12,7 @@ from omegaconf.errors import OmegaConfBaseException
 from tcblran_jax import config as config_lib
 from tcblran_jax.config import Config, ConfigError, to_config, validate
 
-# SPEC section 4, Table I, written out: (system, noise) -> tcBLRAN values, with BLRAN's where they differ.
+# Table I (docs/method.md §8), written out: (system, noise) -> tcBLRAN values, with BLRAN's where they differ.
 TABLE_I = {
     ("pendulum", "clean"): dict(weight_decay=0.1, k_m=12, batch_size=32, gamma_fwd=1.0, gamma_tc=2.0, hidden=128),
     ("pendulum", "20db"): dict(weight_decay=1.0, k_m=12, batch_size=32, gamma_fwd=0.5, gamma_tc=0.5, hidden=128),
@@ -55,7 +55,7 @@ def test_composes_to_table_one(compose, system, noise, model):
     assert got == want
     assert cfg.system.name == system and cfg.model.name == model and cfg.noise.name == noise
     assert cfg.noise.snr_db == (None if noise == "clean" else 20.0)
-    # the SPEC section 1 data settings
+    # the data settings (docs/method.md §3-5)
     assert cfg.system.dt == 0.1 and cfg.system.num_samples == 2200 and list(cfg.system.x0) == [0.8, 0.0]
     assert cfg.system.u_max == 0.15 and cfg.system.lift_dim == 64 and cfg.system.hold == 1
     assert cfg.data.num_eval == 30 and cfg.data.eval_steps == 250

@@ -2,7 +2,8 @@
 
 The numbers were produced by the code before the redesign and reproduced bit for bit after it; a
 refactor that changes any of them changes the method's numbers. (Pinned to float32 CPU results,
-with a tolerance for another CPU's vector units.)
+with a tolerance for another CPU's vector units; one device and vmapped seeds, since a seed's
+float32 sums depend on how its seeds are batched: see docs/method.md §13.)
 """
 
 import json
@@ -13,10 +14,10 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import run as run_lib
 
 GOLDEN_OVERRIDES = {"train": {"seeds": 2, "epochs": 60}, "model": {"hidden": 16}, "peers": ["dmdc"],
-                    "run": {"log_every": 30, "checkpoint_every": 30}}
-FINAL_LOSS = [0.011858578771352768, 0.04367629438638687]  # per seed, epoch 59
-TEST_ERROR = {"mean": 0.5447033844285758, "median": 0.4452250599466093, "min": 0.3158989661722544,
-              "max": 1.0246868550272101}
+                    "run": {"log_every": 30, "checkpoint_every": 30, "devices": 1, "batching": "vmap"}}
+FINAL_LOSS = [0.011754958890378475, 0.043704282492399216]  # per seed, epoch 59
+TEST_ERROR = {"mean": 0.5469892525128033, "median": 0.4474556227448584, "min": 0.32023284382562167,
+              "max": 1.0272229297221083}
 DMDC_ERROR = {"mean": 0.2698505305155524, "median": 0.26560954484344546}
 
 

@@ -1,4 +1,4 @@
-"""Losses: identity, forward and temporal-consistency terms against literal loops over SPEC section 3."""
+"""Losses: identity, forward and temporal-consistency terms against literal loops over the formulas of docs/method.md §7."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ consistency_loss = jax.jit(consistency_loss, static_argnums=2)
 total_loss = jax.jit(total_loss, static_argnums=(0, 3))
 
 
-# ------------------------------------------------- the SPEC formulas, written as loops
+# ------------------------------------------------- the formulas, written as loops
 
 
 def _sq(a, b):
@@ -149,7 +149,7 @@ def test_consistency_off_for_k_tm_1():
 
 def test_consistency_loss_offset_with_no_terms_left():
     """k_tm = M (allowed: validate only asks k_tm <= batch_size) on the last block of the data: the
-    offset q = M-1 has no target left (its only term, p = q, k = 1, is at time n + M). SPEC: every mean
+    offset q = M-1 has no target left (its only term, p = q, k = 1, is at time n + M). docs/method.md §7: every mean
     is over the terms that remain, so L_tc is then the mean over the offsets that keep terms, the same
     way forward_loss and L_q already drop a k with no terms."""
     m = k_tm = 3

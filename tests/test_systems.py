@@ -19,7 +19,7 @@ X0 = np.array([0.8, 0.0])
 U_MAX = 0.15
 
 
-# ------------------------------------------------- independent right-hand sides, from SPEC section 1
+# ------------------------------------------------- independent right-hand sides, from docs/method.md §2
 
 
 def _pendulum_rhs(t, x, u):  # theta'' + (g/l) sin(theta) = u, g = 9.8, l = 1

@@ -1,0 +1,44 @@
+"""The README is a short user's guide whose Python examples run as written."""
+
+from __future__ import annotations
+
+import pathlib
+import re
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+DOCS = ROOT / "docs"
+MAX_README_BYTES = 12_000
+FORBIDDEN = ("shared/", "SPEC")
+
+
+def python_blocks(text: str) -> list[str]:
+    """The bodies of every ```python fenced block, in order."""
+    return re.findall(r"^```python[^\n]*\n(.*?)^```", text, flags=re.MULTILINE | re.DOTALL)
+
+
+def test_readme_has_python_examples():
+    assert python_blocks(README.read_text(encoding="utf-8"))
+
+
+@pytest.mark.parametrize("index", range(len(python_blocks(README.read_text(encoding="utf-8")))))
+def test_readme_python_block_runs(index):
+    source = python_blocks(README.read_text(encoding="utf-8"))[index]
+    code = compile(source, f"README.md python block {index}", "exec")
+    exec(code, {"__name__": f"readme_block_{index}"})  # a fresh namespace; any exception fails
+
+
+def test_readme_is_short():
+    size = len(README.read_bytes())
+    assert size < MAX_README_BYTES, f"README.md is {size} bytes; keep it under {MAX_README_BYTES}"
+
+
+def test_docs_are_self_contained():
+    files = [README, *sorted(p for p in DOCS.rglob("*") if p.is_file())]
+    assert len(files) > 1, "docs/ holds no files"
+    for path in files:
+        text = path.read_text(encoding="utf-8")
+        for word in FORBIDDEN:
+            assert word not in text, f"{path.relative_to(ROOT)} mentions {word!r}"

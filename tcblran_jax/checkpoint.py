@@ -1,7 +1,8 @@
-"""Orbax checkpoints of the stacked training state, and atomic writes of result files."""
+"""Orbax checkpoints of the stacked training state (verified by a digest), and atomic writes of files."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -24,6 +25,7 @@ def write_bytes_atomic(path: str, data: bytes) -> None:
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; a result file gets the usual permissions
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -33,6 +35,12 @@ def write_bytes_atomic(path: str, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_json_atomic(path: str, obj: Any) -> None:
@@ -48,11 +56,32 @@ def read_json(path: str) -> dict:
         return {}
 
 
+DIGEST = "tcblran.sha256"  # in each step folder: the SHA-256 of every other file in it
+UNREADABLE = "checkpoints.unreadable"  # beside the checkpoints: the ones set aside
+
+
+def folder_digest(folder: str) -> str:
+    """SHA-256 over the relative paths and bytes of every file under `folder` but the digest."""
+    h = hashlib.sha256()
+    for root, dirs, names in os.walk(folder):
+        dirs.sort()
+        for name in sorted(names):
+            path = os.path.join(root, name)
+            if os.path.relpath(path, folder) == DIGEST:
+                continue
+            h.update(os.path.relpath(path, folder).encode() + b"\0")
+            with open(path, "rb") as f:
+                h.update(hashlib.sha256(f.read()).digest())
+    return h.hexdigest()
+
+
 class Checkpoints:
     """An orbax `CheckpointManager` keyed by epoch, holding `{"state", "meta"}`.
 
     Saves are synchronous, so a finished save is complete on disk; orbax writes each step to a
     temporary directory and renames it, so a killed save leaves nothing that `latest` returns.
+    Orbax does not checksum what it restores, so each save records a digest of its files and
+    `restore` refuses a checkpoint whose files no longer match it (or that has none).
     """
 
     def __init__(self, directory: str, max_to_keep: int | None = 2):
@@ -69,6 +98,26 @@ class Checkpoints:
             force=True,
         )
         self._manager.wait_until_finished()
+        step = self._step_dir(epoch)
+        write_atomic(os.path.join(step, DIGEST), folder_digest(step))
+
+    def _step_dir(self, epoch: int) -> str:
+        return os.path.join(str(self._manager.directory), str(epoch))
+
+    def verify(self, epoch: int) -> None:
+        """Raise `ValueError` unless the files of checkpoint `epoch` match their recorded digest."""
+        step = self._step_dir(epoch)
+        try:
+            with open(os.path.join(step, DIGEST)) as f:
+                recorded = f.read().strip()
+        except OSError:
+            raise ValueError("it has no digest (its save did not finish)") from None
+        if folder_digest(step) != recorded:
+            raise ValueError("its files do not match their digest (corrupted)")
+
+    def meta(self, epoch: int) -> dict:
+        """The metadata saved with checkpoint `epoch` (not verified)."""
+        return dict(self._manager.restore(epoch, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
 
     def latest_epoch(self) -> int | None:
         return self._manager.latest_step()
@@ -77,7 +126,8 @@ class Checkpoints:
         return list(self._manager.all_steps())
 
     def restore(self, epoch: int, like: Any) -> tuple[Any, dict]:
-        """Restore the state saved at `epoch` into the structure (and dtypes) of `like`."""
+        """Restore the verified state saved at `epoch` into the structure (and dtypes) of `like`."""
+        self.verify(epoch)
         abstract = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), like)
         out = self._manager.restore(
             epoch,
@@ -89,7 +139,7 @@ class Checkpoints:
     def set_aside(self, epoch: int) -> str:
         """Move an unreadable checkpoint out of the manager's folder (kept for inspection)."""
         src = os.path.join(self._manager.directory, str(epoch))
-        dst = os.path.join(os.path.dirname(str(self._manager.directory)), "checkpoints.unreadable", str(epoch))
+        dst = os.path.join(os.path.dirname(str(self._manager.directory)), UNREADABLE, str(epoch))
         os.makedirs(os.path.dirname(dst), exist_ok=True)
         shutil.rmtree(dst, ignore_errors=True)
         shutil.move(src, dst)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from dataclasses import field
 from typing import Any, Optional
 
@@ -128,7 +129,8 @@ class RunConfig:
     """How this process runs: nothing here changes the numbers."""
 
     out_dir: Optional[str] = None  # None: the Hydra run directory
-    resume: bool = False
+    resume: bool = False  # continue from the folder's checkpoints
+    overwrite: bool = False  # replace what an earlier run left in the folder (a finished run too)
     debug: bool = False  # tracebacks instead of one-line errors
     log_every: int = 50  # epochs per compiled chunk, metrics line and log line
     checkpoint_every: int = 100  # epochs between checkpoints
@@ -161,11 +163,30 @@ def to_config(cfg: DictConfig | Config | dict) -> Config:
     choice fails here."""
     if isinstance(cfg, Config):
         return cfg
+    container = OmegaConf.to_container(cfg, resolve=False) if isinstance(cfg, DictConfig) else cfg
+    unknown = _unknown_keys(container, Config)
+    if unknown:  # Hydra's `+key=value` adds keys that merging onto the schema would silently drop
+        raise ConfigError(f"unknown config key(s) {unknown}; see the schema in tcblran_jax/config.py")
     try:
         merged = OmegaConf.merge(OmegaConf.structured(Config), cfg)
     except Exception as err:  # omegaconf's own errors name the key
         raise ConfigError(f"invalid configuration: {err}") from None
     return OmegaConf.to_object(merged)
+
+
+def _unknown_keys(node, schema, prefix: str = "") -> list[str]:
+    """Dotted keys of a nested mapping that the dataclass `schema` does not have."""
+    if not isinstance(node, dict):
+        return []
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    unknown = []
+    for key, value in node.items():
+        field_ = fields.get(key)
+        if field_ is None:
+            unknown.append(prefix + str(key))
+        elif dataclasses.is_dataclass(field_.default_factory if field_.default_factory is not dataclasses.MISSING else None):
+            unknown += _unknown_keys(value, field_.default_factory, f"{prefix}{key}.")
+    return unknown
 
 
 def recorded(cfg: Config) -> dict:
@@ -225,12 +246,16 @@ def _validate_train(t: TrainConfig) -> None:
 
 
 def _validate_run(r: RunConfig) -> None:
+    _need(r.log_every >= 1, f"run.log_every={r.log_every} must be >= 1")
     _need(r.checkpoint_every >= 1, f"run.checkpoint_every={r.checkpoint_every} must be >= 1")
+    _need(not (r.resume and r.overwrite), "run.resume=true and run.overwrite=true exclude each other")
     _need(r.devices is None or r.devices >= 1, f"run.devices={r.devices} must be >= 1 or null")
 
 
 def validate(cfg: Config) -> Config:
     """Semantic checks, run before any data is simulated or any model compiled."""
+    bad = _non_finite(cfg)
+    _need(not bad, f"{', '.join(bad)} must be finite (got NaN or inf)")
     _validate_system(cfg)
     _validate_model(cfg.model)
     _validate_train(cfg.train)
@@ -240,12 +265,25 @@ def validate(cfg: Config) -> Config:
     _need(d.train_trajectories >= 1, f"data.train_trajectories={d.train_trajectories} must be >= 1")
     unknown_peers = sorted(set(cfg.peers) - set(PEERS))
     _need(not unknown_peers, f"peers={unknown_peers} unknown; allowed: {sorted(PEERS)}")
-    _need(cfg.noise.snr_db is None or cfg.noise.snr_db == cfg.noise.snr_db, "noise.snr_db must be a number or null")
+    snr = cfg.noise.snr_db
+    _need(snr is None or -MAX_SNR_DB <= snr <= MAX_SNR_DB, f"noise.snr_db={snr} must lie in [-{MAX_SNR_DB}, {MAX_SNR_DB}] dB or be null")
     if cfg.system.name != "from_file" or cfg.system.n_train is not None:
         check_window(cfg, cfg.system.n_train, f"the training window system.n_train={cfg.system.n_train}")
-        _need(cfg.model.k_tm <= cfg.train.batch_size,
-              f"model.k_tm={cfg.model.k_tm} must be <= train.batch_size={cfg.train.batch_size}")
     return cfg
+
+
+MAX_SNR_DB = 1000.0  # 10**(snr/10) stays inside float64 (beyond ~3080 dB it overflows)
+
+
+def _non_finite(node, prefix: str = "") -> list[str]:
+    """Dotted names of the float values (in lists too) of a config that are NaN or infinite."""
+    if dataclasses.is_dataclass(node):
+        return [k for f in dataclasses.fields(node) for k in _non_finite(getattr(node, f.name), f"{prefix}{f.name}.")]
+    if isinstance(node, dict):
+        return [k for key, v in node.items() for k in _non_finite(v, f"{prefix}{key}.")]
+    if isinstance(node, (list, tuple)):
+        return [k for i, v in enumerate(node) for k in _non_finite(v, f"{prefix}{i}.")]
+    return [prefix[:-1]] if isinstance(node, float) and not math.isfinite(node) else []
 
 
 def check_window(cfg: Config, n_train: int, window: str) -> None:
@@ -256,3 +294,5 @@ def check_window(cfg: Config, n_train: int, window: str) -> None:
         raise ConfigError(f"train.batch_size={batch} exceeds {window}")
     if horizon >= n_train:
         raise ConfigError(f"model.k_m/k_tm horizon {horizon} must be < {window}")
+    if cfg.model.k_tm > batch:
+        raise ConfigError(f"model.k_tm={cfg.model.k_tm} must be <= train.batch_size={batch}")

@@ -28,8 +28,13 @@ def lift_matrix(key: jax.Array, lift_dim: int, state_dim: int) -> np.ndarray:
 
 
 def noise_variance(y_clean: np.ndarray, snr_db: float) -> float:
-    """`mean(y_clean**2) / 10**(snr_db/10)`: one scalar over every entry."""
-    return float(np.mean(np.square(y_clean)) / 10.0 ** (snr_db / 10.0))
+    """`mean(y_clean**2) / 10**(snr_db/10)`: one scalar over every entry; a non-finite one is a `DataError`."""
+    with np.errstate(over="ignore"):
+        power = np.mean(np.square(y_clean))
+    variance = float(power / 10.0 ** (snr_db / 10.0))
+    if not np.isfinite(variance):
+        raise DataError(f"noise.snr_db={snr_db}: the noise variance is not finite for this data (mean(y^2) = {power:.3g})")
+    return variance
 
 
 def gaussian_noise(key: jax.Array, shape, variance: float) -> np.ndarray:
@@ -55,9 +60,13 @@ class Scaler:
 
     @classmethod
     def fit(cls, y: np.ndarray, per_channel: bool = False) -> "Scaler":
+        if not np.all(np.isfinite(y)):
+            raise DataError("y: the training data is not finite after noise (is noise.snr_db too low for its size?)")
         axis = 0 if per_channel else None
         low, high = np.min(y, axis=axis), np.max(y, axis=axis)
         span = high - low
+        if not np.all(np.isfinite(span)):
+            raise DataError("y: the range of the training data overflows float64")
         if np.any(span <= 0):
             raise DataError("y: constant training data (zero range) cannot be min-max scaled")
         return cls(np.asarray(low, np.float64), np.asarray(span, np.float64))

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tcblran_jax import model as model_lib
-from tcblran_jax.data import Dataset, Scaler
+from tcblran_jax.data import DataError, Dataset, Scaler
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "reencode_every"))
@@ -42,6 +42,19 @@ def relative_error_vs_time(x_hat: np.ndarray, x: np.ndarray) -> np.ndarray:
     """`||x_hat_k - x_k|| / ||x_k||` over the last axis; non-finite predictions give inf."""
     err = np.linalg.norm(x_hat - x, axis=-1) / np.linalg.norm(x, axis=-1)
     return np.where(np.isfinite(err), err, np.inf)
+
+
+def check_targets(y: np.ndarray, state_basis: np.ndarray, name: str = "test_y") -> None:
+    """Refuse evaluation targets whose relative error is undefined: an empty set, a zero state, or
+    states whose norm overflows float64 (a `DataError` naming the trajectory and step)."""
+    if y.shape[0] == 0:
+        raise DataError(f"{name}: the evaluation set is empty")
+    with np.errstate(over="ignore"):
+        norms = np.linalg.norm(y @ state_basis, axis=-1)
+    for bad, what in ((~np.isfinite(norms), "overflows float64"), (norms == 0, "is zero")):
+        if bad.any():
+            i, k = np.argwhere(bad)[0]
+            raise DataError(f"{name}: the state norm of trajectory {i} at step {k} {what}: its relative error is undefined")
 
 
 def trajectory_errors(y_hat: np.ndarray, y: np.ndarray, state_basis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -3,6 +3,7 @@ the dataset they give."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 
 import jax
@@ -129,3 +130,14 @@ def file_dataset(
         eval_u=arrays["test_u"] if has_test else None,
         info={"system": "from_file", "path": os.path.abspath(path), "snr_db": snr_db, "split": "test"},
     )
+
+
+def file_digest(path: str) -> str:
+    """The SHA-256 of a file's bytes (what a from_file run's fingerprint covers); missing is a `DataError`."""
+    if not path or not os.path.isfile(path):
+        raise DataError(f"data.path={path!r}: no such file")
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import io
+import logging
+import os
 
 import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import folder as folder_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError
 from tcblran_jax.files import numeric, read_npz, validate_rollout_inputs
+
+log = logging.getLogger("tcblran_jax")
 
 _KEYS = ("run_dir", "input", "output")
 
@@ -41,14 +46,44 @@ def load_inputs(path: str, obs_dim: int, input_dim: int) -> tuple[np.ndarray, np
     return y0, u
 
 
+def check_output(output: str, sources: tuple[str, ...]) -> None:
+    """Refuse an output that would overwrite an input, is a folder, or lies in a run folder in use."""
+    if os.path.isdir(output):
+        raise ConfigError(f"output={output!r} is a folder; name a file (OUT.npz)")
+    real = os.path.realpath(output)
+    for source in sources:
+        if os.path.exists(source) and real == os.path.realpath(source):
+            raise ConfigError(f"output={output!r} is also an input; name another file")
+    if folder_lib.in_use(os.path.dirname(os.path.abspath(output))):
+        raise ConfigError(f"output={output!r} lies in a run folder that a run is using")
+
+
+def ensemble_members(y: np.ndarray, diverged: set[int]) -> tuple[list[int], list[str]]:
+    """The seeds the mean and median are taken over (those that did not diverge), and warnings."""
+    kept = [s for s in range(y.shape[0]) if s not in diverged]
+    warnings = []
+    if not kept:
+        kept = list(range(y.shape[0]))
+        warnings.append(f"every seed diverged in training: y_mean and y_median average all {len(kept)} of them")
+    elif diverged:
+        warnings.append(f"seeds {sorted(diverged)} diverged in training and are left out of y_mean and y_median")
+    bad = int(np.size(y) - np.count_nonzero(np.isfinite(y)))
+    if bad:
+        warnings.append(f"{bad} predicted values are not finite (a seed's rollout blew up)")
+    return kept, warnings
+
+
 def run(args: dict) -> dict:
+    check_output(args["output"], (args["input"], os.path.join(args["run_dir"], run_lib.RESULTS)))
     spec, params, scaler, results = run_lib.load_run(args["run_dir"])
     y0, u = load_inputs(args["input"], spec.obs_dim, spec.input_dim)
     y = eval_lib.predict(spec, params, scaler, y0, u, reencode_every=results["config"]["model"]["reencode_every"])
-    diverged = {d["seed"] for d in results["diverged"]}
-    kept = [s for s in range(y.shape[0]) if s not in diverged] or list(range(y.shape[0]))
-    out = {"y": y, "y_mean": y[kept].mean(axis=0), "y_median": np.median(y[kept], axis=0),
-           "seeds_in_mean": np.asarray(kept)}
+    kept, warnings = ensemble_members(y, {d["seed"] for d in results["diverged"]})
+    for line in warnings:
+        log.warning("%s", line)
+    with np.errstate(invalid="ignore", over="ignore"):
+        out = {"y": y, "y_mean": y[kept].mean(axis=0), "y_median": np.median(y[kept], axis=0),
+               "seeds_in_mean": np.asarray(kept), "warnings": np.asarray(warnings, dtype=str)}
     buffer = io.BytesIO()
     np.savez(buffer, **out)
     ckpt_lib.write_bytes_atomic(args["output"], buffer.getvalue())

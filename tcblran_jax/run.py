@@ -21,6 +21,7 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import files as files_lib
+from tcblran_jax import folder as folder_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax import systems as systems_lib
@@ -45,7 +46,10 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
             d.path, key=key, n_train=s.n_train, snr_db=cfg.noise.snr_db,
             per_channel_scaling=d.per_channel_scaling, min_samples=max(cfg.model.k_m, cfg.model.k_tm) + 1,
         )
-    system = systems_lib.make_system(s.name, s.params, s._target_)
+    try:
+        system = systems_lib.make_system(s.name, s.params, s._target_)
+    except ValueError as err:
+        raise config_lib.ConfigError(str(err)) from None
     if len(s.x0) != system.state_dim:
         raise config_lib.ConfigError(f"system.x0 has {len(s.x0)} entries, system {system.name!r} has {system.state_dim} states")
     return data_lib.simulated_dataset(
@@ -82,9 +86,15 @@ def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.
                        decay_epochs=tuple(cfg.train.decay_epochs))
 
 
-def fingerprint(cfg: config_lib.Config) -> str:
-    """A hash of the recorded config: everything that changes the numbers (not `run`)."""
-    return hashlib.sha256(json.dumps(config_lib.recorded(cfg), sort_keys=True).encode()).hexdigest()[:16]
+def data_digest(cfg: config_lib.Config) -> str | None:
+    """The SHA-256 of a from_file run's data file (the config names only its path); None otherwise."""
+    return files_lib.file_digest(cfg.data.path) if cfg.system.name == "from_file" else None
+
+
+def fingerprint(cfg: config_lib.Config, digest: str | None = None) -> str:
+    """A hash of what the numbers depend on: the recorded config (not `run`) and the data file's digest."""
+    text = json.dumps(config_lib.recorded(cfg), sort_keys=True) + ("" if digest is None else digest)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def data_record(dataset: data_lib.Dataset) -> dict:
@@ -111,20 +121,33 @@ def log_scores(cfg: config_lib.Config, dataset: data_lib.Dataset, results: dict)
         log.info("  peer %-21s mean %.4g median %.4g", name, nan(peer["summary"]["mean"]), nan(peer["summary"]["median"]))
 
 
+PRODUCED = (RESULTS, TIMING, CONFIG, trainer_lib.METRICS, trainer_lib.CHECKPOINTS, ckpt_lib.UNREADABLE)
+
+
 def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
-    """Run one configuration into `out_dir` and return (and write) its results."""
+    """Run one configuration into `out_dir` (holding its lock) and return (and write) its results."""
     cfg = config_lib.validate(config_lib.to_config(cfg))
-    os.makedirs(out_dir, exist_ok=True)
-    ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    folder_lib.prepare(out_dir)
+    with folder_lib.owned(out_dir):
+        return _train_and_evaluate(cfg, out_dir)
+
+
+def _train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
     clock = trainer_lib.PhaseClock()
+    digest = data_digest(cfg)
+    fp = fingerprint(cfg, digest)
+    folder_lib.claim(out_dir, fp, results=RESULTS, produced=PRODUCED, overwrite=cfg.run.overwrite)
     with clock.phase("data"):
         dataset = build_dataset(cfg)
     step_cfg = step_config(cfg, dataset)
-    fp = fingerprint(cfg)
+    trainer_lib.check_resumable(cfg, out_dir, fp)
+    ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
     state, train_info = trainer_lib.train(cfg, dataset, out_dir, step_cfg, fp, clock)
     diverged = [{"seed": s, "epoch": int(state.diverged_epoch[s])} for s in range(cfg.train.seeds) if state.diverged[s]]
-    results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": data_record(dataset), "diverged": diverged}
+    record = data_record(dataset) | ({} if digest is None else {"sha256": digest})
+    results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": record, "diverged": diverged}
     if dataset.eval_y is not None:
+        eval_lib.check_targets(dataset.eval_y, dataset.state_basis)
         with clock.phase("eval"):
             results["evaluation"] = evaluation(cfg, dataset, step_cfg.spec, state)
         with clock.phase("peers"):
@@ -139,18 +162,42 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
 
 
 def read_results(run_dir: str) -> dict:
-    """The `results.json` of a finished run; a folder without one is a `ConfigError`."""
+    """The `results.json` of a finished run; a folder without one, or a torn one, is a `ConfigError`."""
     path = os.path.join(run_dir, RESULTS)
     if not os.path.isfile(path):
         raise config_lib.ConfigError(f"run_dir={run_dir!r} holds no {RESULTS}: is it a finished run?")
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            results = json.load(f)
+        results["config"], results["data"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise config_lib.ConfigError(f"{path} is not a readable results file") from None
+    return results
+
+
+def recorded_config(results: dict, allowed_targets=()) -> config_lib.Config:
+    """The config a run folder records, read as untrusted input: a `system._target_` it names is
+    refused (it would import and run that code) unless listed in `allowed_targets`."""
+    cfg = config_lib.to_config(results["config"])
+    target = cfg.system._target_
+    if target is not None and target not in allowed_targets:
+        raise config_lib.ConfigError(f"the run names system._target_={target!r}, code this command will not import; "
+                                     f"allow it explicitly if you trust it (--allow-target {target})")
+    return cfg
+
+
+def rebuild_dataset(results: dict, split: str | None = None, allowed_targets=()) -> data_lib.Dataset:
+    """A finished run's dataset again (for `split`), refusing a data file changed since it ran."""
+    cfg = recorded_config(results, allowed_targets)
+    if results["data"].get("sha256") != data_digest(cfg):
+        raise config_lib.ConfigError(f"data.path={cfg.data.path!r} has changed since the run read it (SHA-256 differs)")
+    return build_dataset(cfg, split)
 
 
 def load_run(run_dir: str):
     """A finished run's `(spec, stacked params, scaler, results)` from its results and last checkpoint."""
     results = read_results(run_dir)
-    cfg = config_lib.to_config(results["config"])
+    cfg = config_lib.to_config(results["config"])  # builds no system: imports nothing it names
     info = results["data"]
     shapes = data_lib.Dataset(  # only the shapes and dt matter for the model spec
         y_train=np.zeros((info["n_train"], info["obs_dim"])), u_train=np.zeros((info["n_train"] - 1, info["input_dim"])),

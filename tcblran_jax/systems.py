@@ -84,7 +84,11 @@ def make_system(name: str, params: Mapping[str, Any] | None = None, target: str 
             factory = getattr(importlib.import_module(module_name), attr)
         except (ImportError, AttributeError, ValueError) as err:
             raise ValueError(f"system._target_={target!r} cannot be imported: {err}") from None
-        system = factory(**params)
+        try:
+            system = factory(**params)
+        except Exception as err:  # the user's code: its failure, in one line
+            raise ValueError(f"system._target_={target!r} failed with system.params={params}: "
+                             f"{type(err).__name__}: {err}") from None
         if not isinstance(system, ControlAffineSystem):
             raise ValueError(f"system._target_={target!r} returned {type(system).__name__}, not ControlAffineSystem")
         return system

@@ -116,15 +116,31 @@ def restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like: train_lib.TrainSt
     raise config_lib.ConfigError(f"no readable checkpoint in {out_dir}/{CHECKPOINTS}; remove it to start afresh")
 
 
-def resume(cfg: config_lib.Config, plan: Plan, ckpts: ckpt_lib.Checkpoints, state, out_dir: str):
-    """`(state, start_epoch, meta)`: the latest readable checkpoint when resuming, else `state` at 0.
+def check_resumable(cfg: config_lib.Config, out_dir: str, fingerprint: str) -> None:
+    """Refuse, before anything is written, a folder whose checkpoints this run may not continue:
+    any without `run.resume=true`, another config's with it."""
+    ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, CHECKPOINTS))
+    try:
+        latest = ckpts.latest_epoch()
+        if latest is None:
+            return
+        if not cfg.run.resume:
+            raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass run.resume=true to continue it "
+                                         "or run.overwrite=true to start afresh")
+        try:
+            recorded = ckpts.meta(latest)["fingerprint"]
+        except Exception:  # an unreadable newest checkpoint: `resume` sets it aside and checks an older one
+            return
+        if recorded != fingerprint:
+            raise config_lib.ConfigError(f"run.resume=true but {out_dir} was trained with a different config")
+    finally:
+        ckpts.close()
 
-    A folder with checkpoints needs `run.resume=true`, and its checkpoint the same fingerprint.
-    """
+
+def resume(cfg: config_lib.Config, plan: Plan, ckpts: ckpt_lib.Checkpoints, state, out_dir: str):
+    """`(state, start_epoch, meta)`: the latest readable checkpoint when resuming, else `state` at 0."""
     if ckpts.latest_epoch() is None:
         return state, 0, None
-    if not cfg.run.resume:
-        raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass run.resume=true to continue it")
     host_state, meta = restore_latest_readable(ckpts, jax.tree.map(np.asarray, state), out_dir)
     if meta["fingerprint"] != plan.fingerprint:
         raise config_lib.ConfigError(f"run.resume=true but {out_dir} was trained with a different config")

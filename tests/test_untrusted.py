@@ -1,0 +1,323 @@
+"""The fault suite: run folders are untrusted input, a run owns its folder, nothing wrong is silent.
+
+One test per defect of the reliability audit (numbered as there), then property tests of the
+config validator. Runs are tiny (pendulum, 2 seeds, 16 hidden units) and in process, except the
+lock test, which needs a second process to hold the lock.
+"""
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import config as config_lib
+from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import folder as folder_lib
+from tcblran_jax import inference
+from tcblran_jax import run as run_lib
+from tcblran_jax import trainer as trainer_lib
+from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
+from tcblran_jax.data import DataError, noise_variance
+
+TINY = {"train": {"seeds": 2, "epochs": 10}, "model": {"hidden": 16}, "peers": ["dmdc"],
+        "run": {"log_every": 5, "checkpoint_every": 5}}
+
+
+def tiny(**sections) -> config_lib.Config:
+    merged = {k: dict(v) for k, v in TINY.items() if isinstance(v, dict)} | {"peers": TINY["peers"]}
+    for section, values in sections.items():
+        merged[section] = merged.get(section, {}) | values
+    return config_lib.to_config(merged)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("finished")
+    results = run_lib.train_and_evaluate(tiny(), str(out))
+    return out, results
+
+
+def _copy_run(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+# 1. a results file never makes a reader import or call what it names
+def test_01_a_recorded_target_is_refused_without_importing_it(finished, tmp_path):
+    marker = tmp_path / "imported"
+    (tmp_path / "evil_mod.py").write_text(f"open({str(marker)!r}, 'w').close()\nmake = print\n")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        _, results = finished
+        doctored = json.loads(json.dumps(results))
+        doctored["config"]["system"]["_target_"] = "evil_mod.make"
+        with pytest.raises(ConfigError, match="will not import"):
+            run_lib.rebuild_dataset(doctored, "validation")
+        assert not marker.exists()
+    finally:
+        sys.path.remove(str(tmp_path))
+
+
+def test_01_an_allowed_target_is_used(finished):
+    _, results = finished
+    doctored = json.loads(json.dumps(results))
+    doctored["config"]["system"]["_target_"] = "tcblran_jax.systems.pendulum"
+    dataset = run_lib.rebuild_dataset(doctored, "test", allowed_targets=("tcblran_jax.systems.pendulum",))
+    np.testing.assert_array_equal(dataset.y_train, run_lib.build_dataset(tiny()).y_train)
+
+
+# 2. a run owns its folder while it runs; the lock dies with its process
+def test_02_a_folder_in_use_is_refused_and_a_killed_holder_leaves_no_stale_lock(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import time
+        from tcblran_jax import folder
+        with folder.owned({str(tmp_path)!r}):
+            print("held", flush=True)
+            time.sleep(120)
+        """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(ConfigError, match=f"in use by another run \\(host .*, pid {holder.pid}\\)"):
+            run_lib.train_and_evaluate(tiny(), str(tmp_path))
+        assert folder_lib.in_use(str(tmp_path))
+        assert not (tmp_path / "results.json").exists() and not (tmp_path / "config.yaml").exists()
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+        holder.stdout.close()
+    assert not folder_lib.in_use(str(tmp_path))
+    with folder_lib.owned(str(tmp_path)):
+        pass
+
+
+# 3. deleting checkpoints does not let another config replace a finished run
+def test_03_a_finished_run_is_replaced_only_with_overwrite(finished, tmp_path):
+    out = _copy_run(finished[0], tmp_path / "run")
+    (out / "checkpoints").rename(tmp_path / "elsewhere")
+    before = {n: (out / n).read_bytes() for n in ("results.json", "metrics.jsonl", "config.yaml")}
+    with pytest.raises(ConfigError, match="run.overwrite=true"):
+        run_lib.train_and_evaluate(tiny(model={"gamma_tc": 0.0}), str(out))
+    assert {n: (out / n).read_bytes() for n in before} == before
+    results = run_lib.train_and_evaluate(tiny(model={"gamma_tc": 0.0}, run={"overwrite": True}), str(out))
+    assert results["config"]["model"]["gamma_tc"] == 0.0
+    assert json.loads((out / "results.json").read_text())["fingerprint"] == results["fingerprint"]
+
+
+# 4. a from_file run is fingerprinted by the data, not the path
+def test_04_a_changed_data_file_is_refused_on_rerun_and_rebuild(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "traj.npz"
+    y = np.cumsum(rng.normal(size=(40, 3)), axis=0)
+    np.savez(path, y=y, u=rng.uniform(-1, 1, (39, 1)), dt=0.1)
+    cfg = tiny(system={"name": "from_file", "n_train": None}, data={"path": str(path)}, train={"batch_size": 8})
+    results = run_lib.train_and_evaluate(cfg, str(tmp_path / "run"))
+    assert results["data"]["sha256"] == run_lib.data_digest(cfg)
+    np.savez(path, y=y + 1e-3, u=rng.uniform(-1, 1, (39, 1)), dt=0.1)
+    with pytest.raises(ConfigError, match="another config"):
+        run_lib.train_and_evaluate(config_lib.to_config(config_lib.recorded(cfg) | {"run": {"resume": True}}),
+                                   str(tmp_path / "run"))
+    with pytest.raises(ConfigError, match="has changed since the run read it"):
+        run_lib.rebuild_dataset(results)
+
+
+# 5. Hydra's append form for a key the schema lacks is refused
+def test_05_an_appended_unknown_key_is_refused(compose_raw):
+    with pytest.raises(ConfigError, match=r"train\.epoch\b"):
+        config_lib.to_config(compose_raw(["+train.epoch=20"]))
+
+
+# 6. non-finite config values are refused before compute
+@pytest.mark.parametrize("override, name", [({"train": {"lr": float("inf")}}, "train.lr"),
+                                            ({"noise": {"snr_db": float("inf")}}, "noise.snr_db"),
+                                            ({"system": {"x0": [0.8, float("nan")]}}, "system.x0.1")])
+def test_06_non_finite_values_are_refused(override, name):
+    with pytest.raises(ConfigError, match=f"{name}.* must be finite"):
+        config_lib.validate(config_lib.to_config(override))
+
+
+# 7. a flipped bit in a checkpoint is detected and the checkpoint set aside
+def test_07_a_corrupted_checkpoint_is_set_aside(finished, tmp_path):
+    out = _copy_run(finished[0], tmp_path / "run")
+    ckpts = ckpt_lib.Checkpoints(str(out / "checkpoints"))
+    latest = ckpts.latest_epoch()
+    files = sorted(p for p in (out / "checkpoints" / str(latest)).rglob("*")
+                   if p.is_file() and p.name != ckpt_lib.DIGEST and p.stat().st_size > 64)
+    data = bytearray(files[0].read_bytes())
+    data[len(data) // 2] ^= 0x01
+    files[0].write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="corrupted"):
+        ckpts.verify(latest)
+    like = trainer_lib.fresh_state(tiny(), run_lib.step_config(tiny(), run_lib.build_dataset(tiny())))
+    _, meta = trainer_lib.restore_latest_readable(ckpts, like, str(out))
+    assert meta["epoch"] < latest and (out / ckpt_lib.UNREADABLE / str(latest)).is_dir()
+    ckpts.close()
+
+
+# 8. a refused resume leaves the folder's config.yaml alone
+def test_08_a_refused_resume_does_not_rewrite_config_yaml(finished, tmp_path):
+    out = _copy_run(finished[0], tmp_path / "run")
+    (out / "results.json").unlink()
+    before = (out / "config.yaml").read_bytes()
+    with pytest.raises(ConfigError, match="different config"):
+        run_lib.train_and_evaluate(tiny(model={"gamma_tc": 0.5}, run={"resume": True}), str(out))
+    assert (out / "config.yaml").read_bytes() == before
+
+
+# 9. noise that makes the data non-finite is refused, however extreme the level
+def test_09_extreme_noise_levels_are_refused(tmp_path):
+    for snr in (-4000.0, 4000.0):
+        with pytest.raises(ConfigError, match="noise.snr_db"):
+            config_lib.validate(tiny(noise={"snr_db": snr}))
+    with pytest.raises(DataError, match="noise.snr_db"):
+        noise_variance(np.full((4, 2), 1e300), -10.0)
+    rng = np.random.default_rng(1)
+    np.savez(tmp_path / "huge.npz", y=1e307 * rng.normal(size=(40, 2)), u=rng.normal(size=(39, 1)), dt=0.1)
+    cfg = tiny(system={"name": "from_file", "n_train": None}, data={"path": str(tmp_path / "huge.npz")},
+               train={"batch_size": 8}, noise={"snr_db": 20.0})
+    with pytest.raises(DataError):
+        run_lib.build_dataset(cfg)
+
+
+# 10. the chunk length is validated
+@pytest.mark.parametrize("value", [0, -5])
+def test_10_log_every_must_be_positive(value):
+    with pytest.raises(ConfigError, match="run.log_every"):
+        config_lib.validate(tiny(run={"log_every": value}))
+
+
+# 11. metrics that cannot be computed are an error, never a silent null
+@pytest.mark.parametrize("y, what", [(np.zeros((0, 5, 2)), "empty"), (np.ones((3, 5, 2)) * [[[1.0]], [[0.0]], [[1.0]]], "is zero"),
+                                     (np.full((2, 5, 2), 1e300), "overflows")])
+def test_11_undefined_relative_errors_are_refused(y, what):
+    with pytest.raises(DataError, match=what):
+        eval_lib.check_targets(y, np.eye(2))
+
+
+def test_11_a_test_set_with_a_zero_state_fails_the_run(tmp_path):
+    rng = np.random.default_rng(2)
+    y = np.cumsum(rng.normal(size=(40, 2)), axis=0)
+    test_y = rng.normal(size=(3, 6, 2))
+    test_y[1, 3] = 0.0
+    np.savez(tmp_path / "t.npz", y=y, u=rng.normal(size=(39, 1)), dt=0.1, test_y0=test_y[:, 0],
+             test_u=rng.normal(size=(3, 5, 1)), test_y=test_y)
+    cfg = tiny(system={"name": "from_file", "n_train": None}, data={"path": str(tmp_path / "t.npz")},
+               train={"batch_size": 8})
+    with pytest.raises(DataError, match="trajectory 1 at step 3 is zero"):
+        run_lib.train_and_evaluate(cfg, str(tmp_path / "run"))
+    assert not (tmp_path / "run" / "results.json").exists()
+
+
+# 12. predict says when seeds diverged or outputs are not finite, and never overwrites its input
+def test_12_predict_warns_and_refuses_to_overwrite_its_input(finished, tmp_path):
+    y = np.ones((3, 2, 4, 1))
+    assert inference.ensemble_members(y, set()) == ([0, 1, 2], [])
+    kept, warnings = inference.ensemble_members(y, {0, 1, 2})
+    assert kept == [0, 1, 2] and "every seed diverged" in warnings[0]
+    y[1, 0, 0, 0] = np.nan
+    kept, warnings = inference.ensemble_members(y, {1})
+    assert kept == [0, 2] and "seeds [1] diverged" in warnings[0] and "1 predicted values are not finite" in warnings[1]
+    run_dir, _ = finished
+    inputs = tmp_path / "in.npz"
+    np.savez(inputs, y0=np.zeros((1, 64)), u=np.zeros((1, 3, 1)))
+    for output, needle in ((inputs, "also an input"), (tmp_path, "is a folder")):
+        with pytest.raises(ConfigError, match=needle):
+            inference.run({"run_dir": str(run_dir), "input": str(inputs), "output": str(output)})
+    out = inference.run({"run_dir": str(run_dir), "input": str(inputs), "output": str(tmp_path / "out.npz")})
+    assert list(out["warnings"]) == [] and np.load(tmp_path / "out.npz")["warnings"].size == 0
+
+
+# 13. one-line errors where tracebacks were
+def test_13_bad_targets_params_folders_and_results_are_config_errors(tmp_path, finished):
+    with pytest.raises(ConfigError, match="cannot be imported"):
+        run_lib.build_dataset(tiny(system={"_target_": "no_such_module.make"}))
+    with pytest.raises(ConfigError, match="failed with system.params"):
+        run_lib.build_dataset(tiny(system={"_target_": "tcblran_jax.systems.pendulum", "params": {"mass": 1.0}}))
+    with pytest.raises(ConfigError, match="bad parameters for system 'pendulum'"):
+        run_lib.build_dataset(tiny(system={"params": {"mass": 1.0}}))
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(ConfigError, match="is a file, not a folder"):
+        run_lib.train_and_evaluate(tiny(), str(tmp_path / "a_file"))
+    torn = _copy_run(finished[0], tmp_path / "torn")
+    (torn / "results.json").write_text('{"config": {')
+    with pytest.raises(ConfigError, match="not a readable results file"):
+        run_lib.read_results(str(torn))
+    with pytest.raises(ConfigError, match="unreadable; pass run.overwrite=true"):
+        run_lib.train_and_evaluate(tiny(), str(torn))
+
+
+def test_13_file_system_refusals_are_one_line_exit_2(capsys):
+    @refuse_bad_input
+    def read_only():
+        raise PermissionError(13, "Permission denied", "/runs/a/results.json")
+
+    with pytest.raises(SystemExit) as exit_info:
+        read_only()
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "Permission denied" in err and len(err.strip().splitlines()) == 1
+
+
+# 14. result files get the umask's permissions
+def test_14_result_files_follow_the_umask(tmp_path):
+    old = os.umask(0o027)
+    try:
+        ckpt_lib.write_json_atomic(str(tmp_path / "r.json"), {"a": 1})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "r.json").stat().st_mode) == 0o640
+
+
+# 15. k_tm against the batch, for file data too
+def test_15_k_tm_larger_than_the_batch_is_refused_for_file_data(tmp_path):
+    rng = np.random.default_rng(3)
+    np.savez(tmp_path / "t.npz", y=np.cumsum(rng.normal(size=(40, 2)), axis=0), u=rng.normal(size=(39, 1)), dt=0.1)
+    cfg = config_lib.validate(tiny(system={"name": "from_file", "n_train": None}, data={"path": str(tmp_path / "t.npz")},
+                                   train={"batch_size": 4}, model={"k_m": 6, "k_tm": 6}))
+    with pytest.raises(ConfigError, match="model.k_tm=6 must be <= train.batch_size=4"):
+        run_lib.step_config(cfg, run_lib.build_dataset(cfg))
+
+
+# 16. a seed's numbers and the seed count: bit-identical with `map`, to a pinned tolerance with `vmap`
+def _seed0_error(tmp_path, seeds: int, batching: str) -> float:
+    cfg = tiny(train={"seeds": seeds, "epochs": 60}, run={"devices": 1, "batching": batching, "log_every": 60})
+    out = tmp_path / f"{seeds}_{batching}"
+    return run_lib.train_and_evaluate(cfg, str(out))["evaluation"]["per_seed"][0]["mean"]
+
+
+def test_16_a_seeds_result_and_the_seed_count(tmp_path):
+    mapped = [_seed0_error(tmp_path, s, "map") for s in (2, 4)]
+    assert mapped[0] == mapped[1]
+    batched = [_seed0_error(tmp_path, s, "vmap") for s in (1, 4)]
+    assert batched[0] != batched[1]  # batched kernels round differently (docs/method.md §13)
+    assert abs(batched[1] - batched[0]) / batched[0] < 0.02
+
+
+# property tests of the config validator: any value is accepted or refused by name, never a crash
+_NUMBERS = st.one_of(st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True), st.none())
+_FIELDS = ["train.lr", "train.epochs", "train.batch_size", "train.seeds", "train.grad_clip", "model.k_m", "model.k_tm",
+           "model.gamma_tc", "model.reencode_every", "system.dt", "system.n_train", "noise.snr_db", "run.log_every",
+           "run.checkpoint_every", "data.num_eval", "data.eval_steps"]
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(field=st.sampled_from(_FIELDS), value=_NUMBERS)
+def test_config_values_are_accepted_or_refused_by_name(field, value):
+    section, key = field.split(".")
+    try:
+        cfg = config_lib.validate(config_lib.to_config({section: {key: value}}))
+    except ConfigError as err:
+        assert field in str(err) or "horizon" in str(err) or "training window" in str(err), str(err)
+        return
+    assert getattr(getattr(cfg, section), key) == value

@@ -9,8 +9,10 @@
 
 import os as _os
 
+from tcblran_studies.machine import usable_cores
+
 if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""):
-    _count = max(1, min(len(_os.sched_getaffinity(0)), 8))
+    _count = max(1, min(usable_cores(), 8))
     _os.environ["XLA_FLAGS"] = (
         _os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_count}"
     ).strip()

@@ -4,7 +4,7 @@ Step times (vmapped seeds vs a loop of single-seed programs), compile, data simu
 training loop, the projected (and with `--measure-grid` the measured) paper grid, and memory.
 Compile times are cold: the persistent compilation cache is off for this process and the
 subprocesses it starts, except the cache probe, which measures a warm compile on purpose.
-This file is intentionally kept short: all logic lives in `tcblran_jax.benchmark`.
+This file is intentionally kept short: all logic lives in `tcblran_bench.benchmark`.
 """
 
 import os

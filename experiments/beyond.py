@@ -1,4 +1,4 @@
-"""Every number of the README's "Beyond the paper" section, in one command:
+"""Every number of `docs/results.md`, in one command:
 
     python -m experiments.beyond [--dry-run]
 
@@ -8,7 +8,8 @@ data, the retrained option grids and their comparison, the recommended `tcblran_
 for data seeds 1 and 2 with their ablations, the 4x-steps option for data seeds 1 and 2 (and for
 VdP, whose paper length is 2400 steps, data seeds 0-2), the consistency term switched on at epoch
 50 and the several-trajectory options for data seeds 0-2, and the report over data seeds
-(`results/data_seeds.md`).
+(`results/data_seeds.md`). Each option grid names its variant, `+experiment=NAME`
+(`conf/experiment/NAME.yaml`), so its runs record which variant they are.
 """
 
 import argparse
@@ -16,49 +17,54 @@ import shlex
 import subprocess
 import sys
 
+from tcblran_studies.grid import MODELS
+
 DATA_SEEDS = (0, 1, 2)
-PLUS = "--models", "tcblran_plus"
+REPRODUCE, ABLATE = "experiments.reproduce", "experiments.ablate"
+PENDULUM_DUFFING, VDP = ("--systems", "pendulum,duffing"), ("--systems", "vdp")
+# The named variants (conf/experiment/NAME.yaml) over data seeds: (name, systems, model, data seeds),
+# each grid in results/option_NAME/seedS.
+VARIANTS = (
+    ("steps2400", PENDULUM_DUFFING, "tcblran", DATA_SEEDS[1:]),  # 4x the paper's steps where an epoch is one step
+    ("steps9600", VDP, "tcblran", DATA_SEEDS),  # ... and on VdP, whose epoch is four steps
+    ("tc50", (), "tcblran", DATA_SEEDS),  # the consistency term from epoch 50, as in the authors' earlier code
+    ("traj4", PENDULUM_DUFFING, "tcblran_plus", DATA_SEEDS),
+    ("traj2", VDP, "tcblran_plus", DATA_SEEDS),
+)
+
+
+def option_grid(name: str, out: str, *options: str, models: str = "tcblran") -> list[str]:
+    """`experiments.reproduce` of the variant `name` into `out`."""
+    return [REPRODUCE, "--out", out, *options, "--models", models, f"+experiment={name}"]
+
+
+def paper_steps() -> list[list[str]]:
+    """The paper's grid, its ablation, the seed-0 option grids compared on validation, tcblran_plus."""
+    return [
+        [REPRODUCE],
+        [ABLATE],
+        option_grid("stab", "results/option_stab"),
+        [ABLATE, "--out", "results/option_stab"],
+        option_grid("steps2400", "results/option_steps2400", *PENDULUM_DUFFING),
+        [ABLATE, "--out", "results/option_steps2400"],
+        [ABLATE, "--compare", "steps2400=results/option_steps2400", "stab=results/option_stab"],
+        [REPRODUCE, "--out", "results/tcblran_plus", "--models", "tcblran_plus"],
+    ]
 
 
 def commands() -> list[list[str]]:
     """The argument lists of every step, in order."""
-    reproduce, ablate = ["experiments.reproduce"], ["experiments.ablate"]
-    steps = [
-        reproduce,
-        ablate,
-        [*reproduce, "--out", "results/option_stab", "--models", "tcblran", "model.gamma_stab=1.0"],
-        [*ablate, "--out", "results/option_stab"],
-        [*reproduce, "--out", "results/option_steps2400", "--systems", "pendulum,duffing", "--models", "tcblran",
-         "train.steps=2400"],
-        [*ablate, "--out", "results/option_steps2400"],
-        [*ablate, "--compare", "steps2400=results/option_steps2400", "stab=results/option_stab"],
-        [*reproduce, "--out", "results/tcblran_plus", *PLUS],
-    ]
+    steps = paper_steps()
     grids = ["results", "results/tcblran_plus", "results/option_steps2400"]
     for s in DATA_SEEDS[1:]:
-        steps.append([*reproduce, "--out", f"results/data_seed{s}", "--models", "blran,tcblran,tcblran_plus",
-                      f"data.seed={s}"])
-        steps.append([*ablate, "--out", f"results/data_seed{s}"])
-        grids.append(f"results/data_seed{s}")
-    for s in DATA_SEEDS[1:]:  # 4x the paper's steps where an epoch is one step (a VdP epoch is four)
-        out = f"results/option_steps2400/seed{s}"
-        steps.append([*reproduce, "--out", out, "--systems", "pendulum,duffing", "--models", "tcblran",
-                      "train.steps=2400", f"data.seed={s}"])
+        out = f"results/data_seed{s}"
+        steps += [[REPRODUCE, "--out", out, "--models", ",".join(MODELS), f"data.seed={s}"],
+                  [ABLATE, "--out", out]]
         grids.append(out)
-    for s in DATA_SEEDS:
-        out = f"results/option_steps9600/seed{s}"
-        steps.append([*reproduce, "--out", out, "--systems", "vdp", "--models", "tcblran", "train.steps=9600",
-                      f"data.seed={s}"])
-        grids.append(out)
-    for s in DATA_SEEDS:  # the consistency term from epoch 50, as in the authors' earlier code
-        out = f"results/option_tc50/seed{s}"
-        steps.append([*reproduce, "--out", out, "--models", "tcblran", "model.tc_start_epoch=50", f"data.seed={s}"])
-        grids.append(out)
-    for n, systems in ((4, "pendulum,duffing"), (2, "vdp")):
-        for s in DATA_SEEDS:
-            out = f"results/option_traj{n}/seed{s}"
-            steps.append([*reproduce, "--out", out, "--systems", systems, *PLUS, f"data.train_trajectories={n}",
-                          f"data.seed={s}"])
+    for name, systems, model, seeds in VARIANTS:
+        for s in seeds:
+            out = f"results/option_{name}/seed{s}"
+            steps.append([*option_grid(name, out, *systems, models=model), f"data.seed={s}"])
             grids.append(out)
     steps.append(["experiments.data_seeds", "--out", "results/data_seeds", *grids])
     return steps

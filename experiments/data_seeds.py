@@ -13,29 +13,23 @@ import experiments  # noqa: F401
 import argparse
 import sys
 
-from tcblran_jax import checkpoint
+from tcblran_jax.cli import refuse_bad_input
 from tcblran_studies import data_seeds
 
 
+@refuse_bad_input
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="results/data_seeds", help="output path without extension")
     parser.add_argument("grids", nargs="+", help="grid folders, each with runs/")
+    parser.add_argument("--allow-target", action="append", default=[], metavar="MODULE.FACTORY",
+                        help="a system._target_ the runs may name that this command may import (code it runs)")
     args = parser.parse_args(argv)
     runs = data_seeds.collect(args.grids)
     if not runs:
         print(f"error: no finished runs under {args.grids}", file=sys.stderr)
         return 2
-    table = data_seeds.summarize(runs)
-    checkpoint.write_json_atomic(args.out + ".json", {"grids": args.grids, "table": table})
-    text = "\n".join([
-        "Validation medians (per seed / seed-median ensemble), mean [min, max] over data seeds:", "",
-        data_seeds.validation_table(table), "",
-        "Test errors, mean [min, max] over data seeds / mean of the medians (± std of the model-seed means):", "",
-        data_seeds.test_table(table), "", "Test errors of the classical peers, mean [min, max] over data seeds:", "",
-        data_seeds.peers_table(table), "", data_seeds.train_time_line(table), ""])
-    checkpoint.write_atomic(args.out + ".md", text)
-    print(text)
+    print(data_seeds.write_report(args.out, args.grids, runs, allowed_targets=tuple(args.allow_target)))
     return 0
 
 

@@ -2,8 +2,9 @@
 
 `python -m experiments.benchmark [--quick] [--json PATH]` runs `main`. Every number comes from the
 real code paths: settings composed from `conf/` by Hydra, data from `run_lib.build_dataset`,
-the compiled `train.run_chunk` placed and configured as `run_lib.train` does, and
-`run_lib.train_and_evaluate` itself for the numbers "inside the real training loop".
+the compiled `train.run_chunk` placed and configured as `trainer.train` does (`trainer.plan`,
+`trainer.device_windows`), and `run_lib.train_and_evaluate` itself, with the trainer's own phase
+timings (`timing.json`), for the numbers "inside the real training loop".
 """
 
 from __future__ import annotations
@@ -26,20 +27,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tcblran_jax import devices as devices_lib
-from tcblran_jax import windows as windows_lib
+from tcblran_bench.instruments import cpu_meter, machine_info, read_text, reset_peak_rss, rss_mb, run_log, status_mb, timed
+from tcblran_bench.report import format_report
 from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
+from tcblran_jax import devices as devices_lib
 from tcblran_jax import evaluate as eval_lib
-from tcblran_jax import run as run_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
-from tcblran_studies import report
-from tcblran_bench.report import format_report
+from tcblran_jax import run as run_lib
 from tcblran_jax import train as train_lib
+from tcblran_jax import trainer as trainer_lib
+from tcblran_jax import windows as windows_lib
 from tcblran_jax.cli import refuse_bad_input
-from tcblran_bench.instruments import (compile_clock, cpu_meter, machine_info, read_text, reset_peak_rss, rss_mb, run_log,
-                                     spy, status_mb, timed)
+from tcblran_studies.grid import NOISES, PAPER_MODELS, SYSTEMS
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), os.pardir))
 CONF_DIR = os.path.join(REPO, "conf")
@@ -47,8 +48,7 @@ SETTINGS = {  # the paper settings whose step time is measured
     "pendulum": ("system=pendulum", "noise=clean", "model=tcblran"),
     "vdp": ("system=vdp", "noise=clean", "model=tcblran"),
 }
-PAPER_MODELS = getattr(report, "PAPER_MODELS", report.MODELS)
-GRID = tuple((s, n, m) for s in report.SYSTEMS for n in report.NOISES for m in PAPER_MODELS)  # what reproduce runs
+GRID = tuple((s, n, m) for s in SYSTEMS for n in NOISES for m in PAPER_MODELS)  # what reproduce runs
 TARGETS = {  # the issue's targets on a 2-core CPU, float32
     "real_loop_ms_per_step": 4.0,  # 10 pendulum seeds, everything in the loop amortised per step
     "real_loop_vs_single_loop": 0.2,  # ... over the 10 x single-seed loop of the same run
@@ -78,13 +78,12 @@ QUICK = Plan(seeds=(1, 2, 10), chunk_epochs=10, min_steps=40, min_calls=3, real_
 
 @dataclasses.dataclass(frozen=True)
 class Setting:
-    """One composed configuration with its dataset, step config and host training windows."""
+    """One composed configuration with its dataset and step config."""
 
     name: str
     cfg: config_lib.Config
     dataset: data_lib.Dataset
     step_cfg: train_lib.StepConfig
-    windows: windows_lib.Windows | None  # None: not for training (a grid cell's evaluation only)
 
 
 # ---------------------------------------------------------------- settings
@@ -106,17 +105,9 @@ def compose(overrides, conf_dir: str = CONF_DIR) -> config_lib.Config:
     return config_lib.validate(config_lib.to_config(raw))
 
 
-def with_epochs(cfg: config_lib.Config, epochs: int) -> config_lib.Config:
-    """`cfg` training for `epochs` epochs (a `train.steps` length, where the config has one, dropped)."""
-    changes = {"epochs": epochs} | ({"steps": None} if hasattr(cfg.train, "steps") else {})
+def with_train(cfg: config_lib.Config, **changes) -> config_lib.Config:
+    """`cfg` with the `train` fields of `changes` replaced."""
     return config_lib.validate(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes)))
-
-
-def train_epochs(cfg: config_lib.Config, steps_per_epoch: int) -> int:
-    """The epochs `run_lib.train` runs for `cfg` (`train.epochs`, or `train.steps` in epochs)."""
-    if hasattr(experiment, "num_epochs"):
-        return run_lib.num_epochs(cfg, steps_per_epoch)
-    return cfg.train.epochs
 
 
 def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
@@ -124,34 +115,36 @@ def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
     jax.clear_caches()  # the first call pays the simulator's compile, as in a fresh process
     dataset, first = timed(run_lib.build_dataset, cfg)
     _, second = timed(run_lib.build_dataset, cfg)
-    step_cfg = run_lib.step_config(cfg, dataset)
-    horizon = step_cfg.weights.horizon
-    windows = windows_lib.dataset_windows(dataset, horizon, cfg.train.batch_size)
-    return Setting(name, cfg, dataset, step_cfg, windows), {"first_s": first, "second_s": second}
+    return Setting(name, cfg, dataset, run_lib.step_config(cfg, dataset)), {"first_s": first, "second_s": second}
 
 
 # ---------------------------------------------------------------- the compiled chunk
 
 
-def init_host(setting: Setting, num_seeds: int) -> dict:
-    """The stacked initial states of seeds `0 .. num_seeds-1` as host arrays (`train.init_seeds`)."""
-    init_keys, shuffle_keys = train_lib.seed_keys(setting.cfg.train.seed, num_seeds)
-    return jax.tree.map(np.asarray, train_lib.init_seeds(init_keys, shuffle_keys, cfg=setting.step_cfg))
+def init_host(setting: Setting, num_seeds: int) -> train_lib.TrainState:
+    """The stacked initial states of seeds `0 .. num_seeds-1` as host arrays (`trainer.fresh_state`)."""
+    cfg = with_train(setting.cfg, seeds=num_seeds)
+    return jax.tree.map(np.asarray, trainer_lib.fresh_state(cfg, setting.step_cfg))
 
 
-def seed_slice(host_state: dict, seeds: slice) -> dict:
+def seed_slice(host_state: train_lib.TrainState, seeds: slice) -> train_lib.TrainState:
     """Some seeds of stacked host states (seed s has the same keys whatever the seed count)."""
     return jax.tree.map(lambda x: x[seeds], host_state)
 
 
+def seed_count(state: train_lib.TrainState) -> int:
+    """The length of the leading seed axis."""
+    return int(state.diverged.shape[0])
+
+
 @dataclasses.dataclass
 class Placed:
-    """Stacked states and training windows on a seed mesh, and the chunk's static options there."""
+    """Stacked states and training windows on a seed mesh, and how the seeds are batched there."""
 
-    state: dict
-    windows: dict
+    state: train_lib.TrainState
+    windows: windows_lib.Windows
     mesh: Any
-    options: dict  # the keywords of `train.run_chunk` besides `cfg` and `num_epochs`
+    batching: str
 
     @property
     def devices(self) -> int:
@@ -159,31 +152,23 @@ class Placed:
         return int(self.mesh.size)
 
 
-def chunk_options(setting: Setting, mesh, batching: str | None = None) -> dict:
-    """The static options `run_lib.train` gives the chunk: the seed mesh, and the seed
-    batching (`batching`, else `run.batching`, else `train.default_batching`)."""
-    default = devices_lib.default_batching(setting.step_cfg)
-    return {"mesh": mesh, "batching": batching or setting.cfg.run.batching or default}
-
-
-def place(setting: Setting, host_state: dict, batching: str | None = None) -> Placed:
-    """Stacked host states and the windows sharded exactly as `run_lib.train` shards them."""
-    horizon = setting.step_cfg.weights.horizon
-    count = jax.tree.leaves(host_state)[0].shape[0]
-    mesh = devices_lib.seed_mesh(count, setting.cfg.run.devices)
-    windows = devices_lib.replicate(train_lib.windows_to_device(setting.windows, horizon), mesh)
-    state = devices_lib.shard_seeds(jax.tree.map(jnp.asarray, host_state), mesh)
-    return Placed(state, windows, mesh, chunk_options(setting, mesh, batching))
+def place(setting: Setting, host_state: train_lib.TrainState, batching: str | None = None) -> Placed:
+    """Stacked host states and the windows placed exactly as `trainer.train` places them (its
+    `trainer.plan` for this seed count); `batching` overrides the plan's."""
+    plan = trainer_lib.plan(with_train(setting.cfg, seeds=seed_count(host_state)), setting.step_cfg, fingerprint="")
+    state = devices_lib.shard_seeds(jax.tree.map(jnp.asarray, host_state), plan.mesh)
+    return Placed(state, trainer_lib.device_windows(setting.dataset, plan), plan.mesh, batching or plan.batching)
 
 
 def compile_chunk(step_cfg: train_lib.StepConfig, placed: Placed, num_epochs: int):
-    """The compiled chunk of `num_epochs` epochs as `run_lib.train` compiles it, cold (the
+    """The compiled chunk of `num_epochs` epochs as `trainer.train` compiles it, cold (the
     in-memory caches cleared; `experiments.benchmark` switches the persistent cache off), with its
     lowering and compile wall times; called as `chunk(state, windows, epoch)`."""
     jax.clear_caches()
     hyper = train_lib.hyperparameters(step_cfg)
     lowered, lower_s = timed(train_lib.run_chunk.lower, placed.state, placed.windows, jnp.int32(0), hyper,
-                             cfg=train_lib.compile_key(step_cfg), num_epochs=num_epochs, **placed.options)
+                             cfg=train_lib.compile_key(step_cfg), num_epochs=num_epochs, mesh=placed.mesh,
+                             batching=placed.batching)
     compiled, compile_s = timed(lowered.compile)
     def chunk(state, windows, epoch):
         return compiled(state, windows, epoch, hyper)
@@ -211,7 +196,7 @@ class Group:
 
     compiled: Any
     states: list
-    windows: dict
+    windows: windows_lib.Windows
 
 
 def time_rounds(groups: list[Group], calls: int, warmup: int, num_epochs: int, total_epochs: int) -> list[list[float]]:
@@ -249,25 +234,26 @@ def chunk_shape(setting: Setting, plan: Plan) -> tuple[int, int, int]:
     return num_epochs, steps_per_call, calls
 
 
-def measure_seeds(setting: Setting, host_state: dict, single, plan: Plan, batching: str | None) -> dict:
+def measure_seeds(setting: Setting, host_state: train_lib.TrainState, single, plan: Plan,
+                  batching: str | None) -> dict:
     """Stacked seeds in one program against the same seeds as a loop of single-seed programs.
 
     `single` is the compiled one-seed chunk; the two are timed interleaved (`time_rounds`).
     """
     num_epochs, steps_per_call, calls = chunk_shape(setting, plan)
-    num_seeds = jax.tree.leaves(host_state)[0].shape[0]
+    count = seed_count(host_state)
     placed = place(setting, host_state, batching)
     compiled, compile_times = compile_chunk(setting.step_cfg, placed, num_epochs)
-    singles = [place(setting, seed_slice(host_state, slice(s, s + 1))) for s in range(num_seeds)]
+    singles = [place(setting, seed_slice(host_state, slice(s, s + 1))) for s in range(count)]
     groups = [Group(compiled, [placed.state], placed.windows),
               Group(single, [p.state for p in singles], singles[0].windows)]
     with cpu_meter() as cpu:
         vm, loop = time_rounds(groups, calls, plan.warmup_calls, num_epochs, setting.cfg.train.epochs)
     vm, loop = _stats_ms(vm, steps_per_call), _stats_ms(loop, steps_per_call)
     return {
-        "seeds": num_seeds, "devices": placed.devices, "batching": placed.options.get("batching", "vmap"),
+        "seeds": count, "devices": placed.devices, "batching": placed.batching,
         "vmapped": vm | compile_times, "loop": loop, "ratio": vm["median_ms"] / loop["median_ms"],
-        "per_seed_ms": vm["median_ms"] / num_seeds, "cpu": cpu,
+        "per_seed_ms": vm["median_ms"] / count, "cpu": cpu,
     }
 
 
@@ -276,7 +262,8 @@ def step_gflop(setting: Setting) -> float:
     latent scan's body is counted once: an undercount of well under 1 %)."""
     cfg = setting.step_cfg
     params = model_lib.init_params(cfg.spec, jax.random.key(0))
-    batch = jax.tree.map(lambda v: v[: cfg.batch_size], train_lib.windows_to_device(setting.windows, cfg.weights.horizon))
+    windows = windows_lib.dataset_windows(setting.dataset, cfg.weights.horizon, cfg.batch_size)
+    batch = jax.tree.map(lambda v: v[: cfg.batch_size], train_lib.windows_to_device(windows, cfg.weights.horizon))
     grad = jax.jit(jax.value_and_grad(lambda p: losses_lib.total_loss(cfg.spec, p, batch, cfg.weights)[0]))
     cost = grad.lower(params).compile().cost_analysis()
     return float((cost[0] if isinstance(cost, list) else cost)["flops"]) / 1e9
@@ -298,58 +285,46 @@ def measure_steps(setting: Setting, plan: Plan) -> dict:
 # ---------------------------------------------------------------- the real training loop
 
 
-def checkpoint_seconds(state, repeats: int = 3) -> float:
-    """Median wall seconds of one synchronous checkpoint save of `state` (the real loop's saver)."""
-    from tcblran_jax import checkpoint as ckpt_lib
-
-    with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp:
-        ckpts = ckpt_lib.Checkpoints(os.path.join(tmp, "checkpoints"))
-        times = [timed(ckpts.save, e + 1, state, {"epoch": e + 1})[1] for e in range(repeats)]
-        ckpts.close()
-    return statistics.median(times)
-
-
-def loop_counts(t: config_lib.TrainConfig, epochs: int) -> dict:
-    """How many chunks (compiled calls) and checkpoints `run_lib.train` makes over `epochs` from 0."""
+def loop_counts(r: config_lib.RunConfig, epochs: int) -> dict:
+    """How many chunks (compiled calls) and checkpoints `trainer.train` makes over `epochs` from 0."""
     ends = [min(e + r.log_every, epochs) for e in range(0, epochs, r.log_every)]
     return {"chunks": len(ends), "checkpoints": sum(e % r.checkpoint_every == 0 or e == epochs for e in ends)}
 
 
-def real_run(setting: Setting, plan: Plan) -> dict:
-    """`run_lib.train_and_evaluate` of the setting, cold, with its `run_lib.train` call timed.
-
-    The train call's wall splits into the train-step compile and the train time (its own timing
-    dict), other JAX compiles inside it (state init, transfers: JAX's compile events), and the
-    rest (checkpoints, metrics files, logging); outside it come the data build, evaluation,
-    peers and the result files and figures.
-    """
-    cfg = with_epochs(setting.cfg, plan.real_epochs) if plan.real_epochs else setting.cfg
+def timed_run(cfg: config_lib.Config) -> tuple[dict, float]:
+    """`run_lib.train_and_evaluate` of `cfg` into a temporary folder, cold: `(its timing.json, wall s)`."""
     jax.clear_caches()  # compile cold, as in a fresh process
     with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp, run_log(os.path.join(tmp, "run.log")):
-        with compile_clock() as events, spy(experiment, "train") as spans:
-            _, total = timed(run_lib.train_and_evaluate, cfg, tmp)
-        timing = json.loads(read_text(os.path.join(tmp, run_lib.TIMING)))
-    if len(spans) != 1:
-        raise RuntimeError(f"run_lib.train_and_evaluate called run_lib.train {len(spans)} times, expected once")
-    (t0, t1), = spans
-    spe = timing.get("steps_per_epoch", setting.step_cfg.num_blocks)
-    epochs = train_epochs(cfg, spe)
-    steps, train_wall = epochs * spe, t1 - t0
-    other_compile = max(sum(d for when, d in events if t0 <= when <= t1) - timing["compile_s"], 0.0)
-    outside = sum(timing.get(k, 0.0) for k in ("data_s", "eval_s", "peers_s"))
+        _, total = timed(run_lib.train_and_evaluate, cfg, tmp)
+        return json.loads(read_text(os.path.join(tmp, run_lib.TIMING))), total
+
+
+def real_run(setting: Setting, plan: Plan) -> dict:
+    """`run_lib.train_and_evaluate` of the setting, cold, split by the trainer's own phase timings.
+
+    The trainer's wall (`trainer_s`) splits into the train-step compile, the train time, the
+    state init (its compile, mostly) and the rest (metrics, checkpoints, placement, logging);
+    outside it come the data build, evaluation, peers and the result files.
+    """
+    cfg = with_train(setting.cfg, epochs=plan.real_epochs, steps=None) if plan.real_epochs else setting.cfg
+    timing, total = timed_run(cfg)
+    epochs = trainer_lib.num_epochs(cfg, timing["steps_per_epoch"])
+    steps, wall, compile_s = epochs * timing["steps_per_epoch"], timing["trainer_s"], timing["compile_s"]
+    counts = loop_counts(cfg.run, epochs)
     out = {
-        "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, **loop_counts(cfg.train, epochs),
-        "devices": timing.get("devices"), "total_s": total, "wall_s": train_wall,
-        "compile_s": timing["compile_s"], "train_s": timing["train_s"], "other_compile_s": other_compile,
-        "rest_s": max(train_wall - timing["compile_s"] - timing["train_s"] - other_compile, 0.0),
-        "checkpoint_save_s": checkpoint_seconds(init_host(setting, cfg.train.seeds)),
+        "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, **counts, "devices": timing["devices"],
+        "total_s": total, "wall_s": wall, "compile_s": compile_s, "train_s": timing["train_s"],
+        "other_compile_s": timing["init_s"],
+        "rest_s": max(wall - compile_s - timing["train_s"] - timing["init_s"], 0.0),
+        "checkpoint_save_s": timing["checkpoint_s"] / counts["checkpoints"],
         "train_ms_per_step": 1e3 * timing["train_s"] / steps,
-        "all_in_ms_per_step": 1e3 * (train_wall - timing["compile_s"]) / steps,
-        "loop_ms_per_step": 1e3 * (train_wall - timing["compile_s"] - other_compile) / steps,
-        "data_s": timing.get("data_s", 0.0), "eval_s": timing.get("eval_s", 0.0), "peers_s": timing.get("peers_s", 0.0),
-        "results_s": max(total - train_wall - outside, 0.0),
+        "all_in_ms_per_step": 1e3 * (wall - compile_s) / steps,
+        "loop_ms_per_step": 1e3 * (wall - compile_s - timing["init_s"]) / steps,
+        **{k: timing[k] for k in ("data_s", "eval_s", "peers_s")},
+        "results_s": max(total - wall - sum(timing[k] for k in ("data_s", "eval_s", "peers_s")), 0.0),
+        "timing": timing,
     }
-    return out | full_run_estimate(out, train_epochs(setting.cfg, spe))
+    return out | full_run_estimate(out, trainer_lib.num_epochs(setting.cfg, timing["steps_per_epoch"]))
 
 
 def full_run_estimate(run: dict, full_epochs: int) -> dict:
@@ -369,7 +344,7 @@ def full_run_estimate(run: dict, full_epochs: int) -> dict:
 def shape_key(step_cfg: train_lib.StepConfig) -> str:
     """What fixes a train step's cost: model shapes, batch, batches per epoch and horizons."""
     s, w = step_cfg.spec, step_cfg.weights
-    return (f"obs{s.obs_dim}-in{s.input_dim}-lat{s.latent_dim}-h{s.hidden}x{s.depth}-{s.discretization}"
+    return (f"obs{s.obs_dim}-in{s.input_dim}-lat{s.latent_dim}-h{s.hidden}x{s.depth}-{s.discretization.value}"
             f"-b{step_cfg.batch_size}x{step_cfg.num_blocks}-km{w.k_m}-ktm{w.k_tm}")
 
 
@@ -386,7 +361,7 @@ def step_classes(settings: dict, steps: dict, runs: dict) -> dict:
                      "per_chunk_s": run["rest_s"] / run["chunks"], "results_s": run["results_s"],
                      "source": f"real run of {name}"}
         else:
-            row = next((r for r in steps.get(name, {}).get("rows", []) if r["seeds"] == setting.cfg.train.seeds), None)
+            row = next((r for r in steps[name]["rows"] if r["seeds"] == setting.cfg.train.seeds), None)
             if row is None:
                 continue
             entry = {"step_s": row["vmapped"]["median_ms"] / 1e3, "compile_s": row["vmapped"]["compile_s"],
@@ -397,9 +372,8 @@ def step_classes(settings: dict, steps: dict, runs: dict) -> dict:
 
 def evaluate_timed(setting: Setting, params, diverged) -> dict:
     """Wall seconds of the evaluation and of the classical peers, called as `train_and_evaluate` calls them."""
-    model = setting.cfg.model
-    kwargs = {"reencode_every": model.reencode_every} if hasattr(model, "reencode_every") else {}
-    _, eval_s = timed(eval_lib.evaluate, setting.step_cfg.spec, params, setting.dataset, diverged, **kwargs)
+    _, eval_s = timed(eval_lib.evaluate, setting.step_cfg.spec, params, setting.dataset, diverged,
+                      reencode_every=setting.cfg.model.reencode_every)
     _, peers_s = timed(eval_lib.evaluate_peers, setting.dataset, setting.cfg.peers)
     return {"eval_s": eval_s, "peers_s": peers_s}
 
@@ -413,15 +387,15 @@ def grid_cell(system: str, noise: str, model: str, overrides) -> dict:
     cfg = compose([f"system={system}", f"noise={noise}", f"model={model}", *overrides])
     dataset, data_s = timed(run_lib.build_dataset, cfg)
     step_cfg = run_lib.step_config(cfg, dataset)
-    setting = Setting(f"{system}_{noise}_{model}", cfg, dataset, step_cfg, None)
+    setting = Setting(f"{system}_{noise}_{model}", cfg, dataset, step_cfg)
     params = model_lib.init_params(step_cfg.spec, jax.random.key(cfg.train.seed))  # eager: no per-cell compile
     stacked = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], cfg.train.seeds, axis=0), params)
     evals = evaluate_timed(setting, stacked, np.zeros(cfg.train.seeds, bool))
-    epochs = train_epochs(cfg, step_cfg.num_blocks)
+    epochs = trainer_lib.num_epochs(cfg, step_cfg.num_blocks)
     return {
         "cell": setting.name, "key": shape_key(step_cfg), "compile_key": repr(train_lib.compile_key(step_cfg)),
         "seeds": cfg.train.seeds, "epochs": epochs,
-        "steps": epochs * step_cfg.num_blocks, "chunks": loop_counts(cfg.train, epochs)["chunks"],
+        "steps": epochs * step_cfg.num_blocks, "chunks": loop_counts(cfg.run, epochs)["chunks"],
         "data_s": data_s, **evals,
     }
 
@@ -487,7 +461,7 @@ def measure_grid(overrides) -> dict:
         paths = sorted(glob.glob(os.path.join(tmp, "runs", "*", run_lib.TIMING)))
         timings = [json.loads(read_text(p)) for p in paths]
         tail = read_text(os.path.join(tmp, "reproduce.log"))[-2000:] if proc.returncode else ""
-    sums = {k: sum(t.get(k, 0.0) for t in timings) for k in ("data_s", "compile_s", "train_s", "eval_s", "peers_s")}
+    sums = {k: sum(t[k] for t in timings) for k in ("data_s", "compile_s", "train_s", "eval_s", "peers_s")}
     return {"wall_s": wall, "returncode": proc.returncode, "runs": len(timings), "sums": sums,
             "other_s": wall - sum(sums.values()), "log_tail": tail}
 
@@ -514,7 +488,7 @@ def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -
                                                         "temp_size_in_bytes", "generated_code_size_in_bytes")
              if analysis is not None and hasattr(analysis, k)}
     return {"setting": name, "seeds": num_seeds, "devices": placed.devices, "epochs_per_call": num_epochs,
-            "batching": placed.options.get("batching", "vmap"), "rss_after_data_mb": after_data,
+            "batching": placed.batching, "rss_after_data_mb": after_data,
             "peak_rss_data_mb": data_peak, "peak_rss_program_mb": status_mb("VmHWM") if reset else None,
             "peak_rss_mb": rss_mb(), "xla_mb": sizes, **compile_times}
 
@@ -535,7 +509,7 @@ def memory_subprocess(name: str, num_seeds: int, num_epochs: int | None, overrid
 
 def default_rows(results: dict, name: str) -> list[dict]:
     """A setting's step-time rows under the real loop's batching (the first of the plan)."""
-    rows = results["steps"].get(name, {}).get("rows", [])
+    rows = results["steps"][name]["rows"] if name in results["steps"] else []
     return [r for r in rows if r["batching"] == rows[0]["batching"]] if rows else []
 
 
@@ -635,7 +609,7 @@ def run(args: argparse.Namespace) -> dict:
         with stage(results, f"{name}/data", "dataset simulation"):
             settings[name], results["data"][name] = prepare(name, cfg)
         results["settings"][name] = {"overrides": list(SETTINGS[name]), "seeds": cfg.train.seeds,
-                                     "epochs": train_epochs(cfg, settings[name].step_cfg.num_blocks),
+                                     "epochs": trainer_lib.num_epochs(cfg, settings[name].step_cfg.num_blocks),
                                      "shape": shape_key(settings[name].step_cfg)}
         with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, one program vs a loop"):
             results["steps"][name] = measure_steps(settings[name], plan)

@@ -1,12 +1,12 @@
-"""Measuring instruments of the benchmark: the machine, CPU noise, compile events, call spans, memory.
+"""Measuring instruments of the benchmark: the machine, CPU noise, wall time, the run log, memory.
 
-Each is independent of what is measured: the benchmark (`tcblran_jax.benchmark`) composes them.
+Each is independent of what is measured: the benchmark (`tcblran_bench.benchmark`) composes them;
+the phases of a training run are timed by the trainer itself (`timing.json`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import functools
 import logging
 import os
 import platform
@@ -15,14 +15,7 @@ import time
 
 import jax
 
-
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (the platform's processor string elsewhere)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
+from tcblran_studies.machine import cpu_model, usable_cores
 
 
 def _version(module: str) -> str | None:
@@ -37,7 +30,7 @@ def machine_info() -> dict:
     """CPU, cores, backend, devices and library versions of this process."""
     devices = jax.devices()
     return {
-        "cpu": cpu_model(), "cores": len(os.sched_getaffinity(0)), "cpu_count": os.cpu_count(),
+        "cpu": cpu_model(), "cores": usable_cores(), "cpu_count": os.cpu_count(),
         "backend": jax.default_backend(), "device_count": len(devices),
         "device_kind": devices[0].device_kind, "platform": platform.platform(),
         "python": platform.python_version(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -81,49 +74,6 @@ def timed(fn, *args, **kwargs):
     t0 = time.perf_counter()
     out = fn(*args, **kwargs)
     return out, time.perf_counter() - t0
-
-
-COMPILE_EVENTS = (
-    "/jax/core/compile/jaxpr_trace_duration",
-    "/jax/core/compile/jaxpr_to_mlir_module_duration",
-    "/jax/core/compile/backend_compile_duration",
-)
-
-
-@contextlib.contextmanager
-def compile_clock():
-    """A list that collects, while open, `(when, seconds)` of JAX's tracing, lowering and compiling."""
-    events = []
-
-    def listener(event: str, duration: float, **_):
-        if event in COMPILE_EVENTS:
-            events.append((time.perf_counter(), duration))
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        yield events
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
-
-
-@contextlib.contextmanager
-def spy(module, name: str):
-    """A list of `(start, end)` of every call of `module.name` while open (wrapped, then restored)."""
-    original, spans = getattr(module, name), []
-
-    @functools.wraps(original)
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return original(*args, **kwargs)
-        finally:
-            spans.append((t0, time.perf_counter()))
-
-    setattr(module, name, wrapper)
-    try:
-        yield spans
-    finally:
-        setattr(module, name, original)
 
 
 @contextlib.contextmanager

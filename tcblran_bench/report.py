@@ -1,28 +1,20 @@
-"""The benchmark's results as markdown tables (a pure function of `tcblran_jax.benchmark.run`'s dict)."""
+"""The benchmark's results as markdown tables (a pure function of `tcblran_bench.benchmark.run`'s dict)."""
 
 from __future__ import annotations
 
+from tcblran_studies.tables import fmt, markdown_table
 
-def _f(v, digits: int = 2) -> str:
-    """A table cell: None as '-', booleans as yes/no, floats rounded."""
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.{digits}f}"
-    return str(v)
+CELLS = {"digits": 2, "fixed": True, "none": "-"}  # the benchmark's cells: two decimals, None as '-'
 
 
 def md_table(header: list[str], rows: list[list]) -> str:
-    """A markdown table; numbers formatted with two decimals, None as '-'."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(_f(c) for c in r) + " |" for r in rows])
+    """A markdown table of benchmark cells (`CELLS`)."""
+    return markdown_table(header, rows, **CELLS)
 
 
 def steps_table(name: str, steps: dict) -> str:
     """Step times of one setting: S seeds in one program vs a loop of S single-seed programs."""
-    gflop = steps.get("step_gflop")
+    gflop = steps["step_gflop"]
     head = (f"### {name}: {steps['steps_per_epoch']} step(s)/epoch, {steps['epochs_per_call']} epochs/call, "
             f"single-seed compile {steps['single_compile']['compile_s']:.2f} s"
             + (f", {1e3 * gflop:.0f} MFLOP per seed-step (loss and gradient)" if gflop else ""))
@@ -41,12 +33,12 @@ def real_table(real: dict) -> str:
              r["rest_s"], r["checkpoints"], r["checkpoint_save_s"], r["train_ms_per_step"], r["all_in_ms_per_step"],
              r["loop_ms_per_step"], r["data_s"], r["eval_s"], r["peers_s"], r["results_s"], r["full_epoch_s"] * 1e3,
              r["full_all_in_ms_per_step"], r["full_run_s"], r["full_run_extrapolated"]] for n, r in real.items()]
-    return ("### real training loop (`run_lib.train_and_evaluate`, its `run_lib.train` call timed)\n\n"
-            "train wall = step compile + train + other compiles (state init, transfers) + rest (checkpoints, "
-            "metrics, logging); all-in ms/step = (train wall - step compile) / steps; no-compile ms/step = "
-            "(train + rest) / steps; results = result files and figures; a shorter run is extrapolated to the "
+    return ("### real training loop (`run_lib.train_and_evaluate`, the trainer's own phase timings)\n\n"
+            "train wall = step compile + train + state init (its compile, mostly) + rest (metrics, checkpoints, "
+            "placement, logging); all-in ms/step = (train wall - step compile) / steps; no-compile ms/step = "
+            "(train + rest) / steps; results = the result files; a shorter run is extrapolated to the "
             "full one (compiles, data, evaluation and results once, the rest scaled)\n\n" + md_table(
-                ["setting", "S", "epochs", "steps", "train wall s", "step compile s", "train s", "other compiles s",
+                ["setting", "S", "epochs", "steps", "train wall s", "step compile s", "train s", "state init s",
                  "rest s", "ckpts", "s/ckpt", "train ms/step", "all-in ms/step", "no-compile ms/step", "data s",
                  "eval s", "peers s", "results s", "full run: ms/epoch incl. eval", "all-in ms/step", "wall s",
                  "extrapolated"], rows))
@@ -81,7 +73,7 @@ def memory_line(mem: dict) -> str:
     return (f"### memory\n\n{mem['setting']} {mem['seeds']} seeds ({mem['batching']}, {mem['devices']} devices): "
             f"peak RSS of the process {mem['peak_rss_mb']:.0f} MB (data build {mem['peak_rss_data_mb']:.0f} MB); "
             f"from after the data ({mem['rss_after_data_mb']:.0f} MB), compiling and running the program: "
-            f"{_f(mem['peak_rss_program_mb'], 0)} MB; XLA buffers "
+            f"{fmt(mem['peak_rss_program_mb'], 0, fixed=True, none='-')} MB; XLA buffers "
             + ", ".join(f"{k.replace('_size_in_bytes', '')} {v:.1f} MB" for k, v in mem["xla_mb"].items()))
 
 
@@ -101,14 +93,8 @@ def format_report(results: dict) -> str:
     parts.append("### dataset simulation (`build_dataset`)\n\n" + md_table(
         ["setting", "first call s", "second call s"],
         [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
-    if results.get("grid"):
-        parts.append(grid_table(results["grid"]))
-    if results.get("grid_measured"):
-        parts.append(measured_grid_line(results["grid_measured"]))
-    if results.get("memory"):
-        parts.append(memory_line(results["memory"]))
-    if results.get("cache"):
-        parts.append(cache_line(results["cache"]))
+    optional = {"grid": grid_table, "grid_measured": measured_grid_line, "memory": memory_line, "cache": cache_line}
+    parts += [write(results[part]) for part, write in optional.items() if results.get(part)]  # parts run on request
     note = f"overrides {results['overrides']} in effect: not the paper settings\n\n" if results["overrides"] else ""
     parts.append("### targets\n\n" + note + md_table(
         ["target", "limit", "value", "met", "note"],

@@ -14,13 +14,13 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from tcblran_studies.grid import MODELS, NOISES
+
 __all__ = [
-    "NOISES", "MODELS", "finite_values", "dropped_counts", "error_boxplots_figure", "error_boxplots",
+    "finite_values", "dropped_counts", "error_boxplots_figure", "error_boxplots",
     "error_vs_time_figure", "error_vs_time", "trajectory_figure", "trajectory_plot", "save_figure",
 ]
 
-NOISES = ("clean", "20db")
-MODELS = ("blran", "tcblran")
 _NOISE_LABELS = {"clean": "clean", "20db": "20 dB SNR"}
 _MODEL_LABELS = {"blran": "BLRAN", "tcblran": "tcBLRAN"}
 _MODEL_COLORS = {"blran": "C7", "tcblran": "C0"}

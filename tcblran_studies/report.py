@@ -10,11 +10,10 @@ import platform
 import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
-
-SYSTEMS = ("pendulum", "vdp", "duffing")
-NOISES = ("clean", "20db")
-MODELS = ("blran", "tcblran", "tcblran_plus")  # table order
-PAPER_MODELS = ("blran", "tcblran")
+from tcblran_jax import run as run_lib
+from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
+from tcblran_studies.machine import cpu_model
+from tcblran_studies.tables import fmt, markdown_table, mean_median
 
 
 def read_runs(runs_dir: str) -> list[dict]:
@@ -26,10 +25,10 @@ def read_runs(runs_dir: str) -> list[dict]:
     return runs
 
 
-def train_seconds(run_dir: str) -> float | None:
-    """The seconds of training behind a finished run (its `timing.json`), or None if unrecorded."""
-    seconds = ckpt_lib.read_json(os.path.join(run_dir, "timing.json")).get("train_s")
-    return None if seconds is None else float(seconds)
+def train_seconds(run_dir: str) -> float:
+    """The seconds of training behind a finished run (`train_s` of its `timing.json`)."""
+    with open(os.path.join(run_dir, run_lib.TIMING)) as f:
+        return float(json.load(f)["train_s"])
 
 
 def load_runs(runs_dir: str) -> dict:
@@ -78,45 +77,35 @@ def sorted_settings(keys) -> list[str]:
     return sorted(keys, key=rank)
 
 
-def _fmt(v) -> str:
-    return "n/a" if v is None else f"{v:.3g}"
+def _model_cell(r: dict | None) -> str:
+    """`mean / median (± std of the seed means)`, with the diverged seeds and non-finite rollouts."""
+    if r is None:
+        return "-"
+    return (f"{mean_median(r)} (±{fmt(r['seed_mean_std'])})"
+            + (f", {r['diverged_seeds']} div." if r["diverged_seeds"] else "")
+            + (f", {r['nonfinite']} inf" if r["nonfinite"] else ""))
 
 
-def markdown_table(table: dict) -> str:
+def summary_table(table: dict) -> str:
     """Mean / median error per setting; the model columns add the std of the seed means."""
     peers = sorted({p for e in table.values() for p in e["peers"]})
     models = [m for m in MODELS if any(m in e["models"] for e in table.values())]
-    head = ["setting"] + models + peers
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     for key in sorted_settings(table):
         e = table[key]
-        cells = [key]
-        for m in models:
-            r = e["models"].get(m)
-            cells.append("-" if r is None else
-                         f"{_fmt(r['mean'])} / {_fmt(r['median'])} (±{_fmt(r['seed_mean_std'])})"
-                         + (f", {r['diverged_seeds']} div." if r["diverged_seeds"] else "")
-                         + (f", {r['nonfinite']} inf" if r["nonfinite"] else ""))
-        cells += [f"{_fmt(e['peers'][p]['mean'])} / {_fmt(e['peers'][p]['median'])}" if p in e["peers"] else "-"
-                  for p in peers]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        rows.append([key, *(_model_cell(e["models"].get(m)) for m in models),
+                     *(mean_median(e["peers"][p]) if p in e["peers"] else "-" for p in peers)])
+    return markdown_table(["setting", *models, *peers], rows)
 
 
 def machine() -> dict:
     import jax
 
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "backend": jax.default_backend(),
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "backend": jax.default_backend(),
             "devices": len(jax.devices()), "jax": jax.__version__, "python": platform.python_version()}
 
 
-def figures(runs: dict, fig_dir: str) -> list[str]:
+def figures(runs: dict, fig_dir: str, allowed_targets=()) -> list[str]:
     """Box plots per system (paper Figs. 2, 4, 5), error vs time (Fig. 3), one trajectory per system."""
     from tcblran_studies import plots
 
@@ -136,21 +125,19 @@ def figures(runs: dict, fig_dir: str) -> list[str]:
             dt = next(r["data"]["dt"] for k, r in runs.items() if k[0] == system)
             written += plots.error_vs_time(curves, dt, os.path.join(fig_dir, f"error_vs_time_{system}"),
                                            title=f"{system}: relative error vs time")
-        written += _trajectory_figure(runs, system, fig_dir)
+        written += _trajectory_figure(runs, system, fig_dir, allowed_targets)
     return written
 
 
-def _trajectory_figure(runs: dict, system: str, fig_dir: str) -> list[str]:
+def _trajectory_figure(runs: dict, system: str, fig_dir: str, allowed_targets=()) -> list[str]:
     """Prediction vs truth for the first evaluation IC, each model trained on clean data."""
-    from tcblran_jax import config as config_lib
     from tcblran_jax import evaluate as eval_lib
-    from tcblran_jax import run as run_lib
     from tcblran_studies import plots
 
     chosen = [(m, runs[(system, "clean", m)]) for m in MODELS if (system, "clean", m) in runs]
     if not chosen:
         return []
-    dataset = run_lib.build_dataset(config_lib.to_config(chosen[0][1]["config"]))
+    dataset = run_lib.rebuild_dataset(chosen[0][1], allowed_targets=allowed_targets)
     if dataset.eval_y is None:
         return []
     basis = dataset.state_basis
@@ -171,20 +158,19 @@ def previous_summary(out_dir: str) -> dict:
     return ckpt_lib.read_json(os.path.join(out_dir, "summary.json"))
 
 
-def write_report(out_dir: str, *, wall_s: float | None = None, command: str = "") -> dict:
+def write_report(out_dir: str, *, wall_s: float | None = None, command: str = "", allowed_targets=()) -> dict:
     """Aggregate `out_dir/runs/*` into `out_dir/summary.{json,md}` and `out_dir/figures/`."""
     runs = load_runs(os.path.join(out_dir, "runs"))
     table = summarize_runs(runs)
-    fig_paths = figures(runs, os.path.join(out_dir, "figures"))
-    seconds = [train_seconds(r["run_dir"]) for r in runs.values()]
-    train_s = None if None in seconds else float(sum(seconds))
+    fig_paths = figures(runs, os.path.join(out_dir, "figures"), allowed_targets)
+    train_s = float(sum(train_seconds(r["run_dir"]) for r in runs.values()))
     summary = {"command": command, "wall_s": wall_s, "train_s": train_s, "machine": machine(), "table": table,
                "figures": [os.path.relpath(p, out_dir) for p in fig_paths]}
     ckpt_lib.write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
     md = ["# Reproduction summary\n", f"Command: `{command}`  ", f"Machine: {summary['machine']}  ",
-          f"Wall time of this command: {_fmt(wall_s)} s (runs it found finished are only re-evaluated); "
-          f"training behind the runs, summed: {_fmt(train_s)} s\n",
+          f"Wall time of this command: {fmt(wall_s)} s (runs it found finished are only re-evaluated); "
+          f"training behind the runs, summed: {fmt(train_s)} s\n",
           "Time-averaged relative error over the evaluation ICs x seeds, `mean / median (± std of the seed means)`;",
-          "seeds that diverged in training are excluded and counted.\n", markdown_table(table), ""]
+          "seeds that diverged in training are excluded and counted.\n", summary_table(table), ""]
     ckpt_lib.write_atomic(os.path.join(out_dir, "summary.md"), "\n".join(md) + "\n")
     return summary

@@ -6,8 +6,8 @@ import sys
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# A small, fast configuration of the real pipeline (pendulum, 2 seeds, narrow networks).
-SMALL = ["train.seeds=2", "model.hidden=16", "run.log_every=5", "run.checkpoint_every=5", "peers=[dmdc]"]
+# A small, fast configuration of the real pipeline (pendulum, 2 seeds, narrow networks): conf/debug/small.yaml.
+SMALL = ["+debug=small"]
 
 
 def cli(module: str, *args: str, timeout: float = 300, **popen) -> subprocess.CompletedProcess:

@@ -8,11 +8,11 @@ import pytest
 from tcblran_studies import data_seeds
 
 
-def _write_run(root, name, model, seed, trajectories=1, steps=None, **model_options):
+def _write_run(root, name, model, seed, experiment=None):
     run = root / "runs" / name
     run.mkdir(parents=True)
-    config = {"system": {"name": "vdp"}, "noise": {"name": "clean"}, "model": {"name": model, **model_options},
-              "data": {"seed": seed, "train_trajectories": trajectories}, "train": {"steps": steps}}
+    config = {"system": {"name": "vdp"}, "noise": {"name": "clean"}, "model": {"name": model},
+              "data": {"seed": seed}, "experiment": experiment}
     (run / "results.json").write_text(json.dumps({"config": config}))
     return run
 
@@ -20,14 +20,12 @@ def _write_run(root, name, model, seed, trajectories=1, steps=None, **model_opti
 def test_runs_are_grouped_by_variant_and_data_seed(tmp_path):
     _write_run(tmp_path / "a", "x", "tcblran", 0)
     _write_run(tmp_path / "b", "x", "tcblran", 1)
-    _write_run(tmp_path / "b", "y", "tcblran_plus", 1, trajectories=4)
-    _write_run(tmp_path / "b", "z", "tcblran", 1, steps=2400)
-    _write_run(tmp_path / "b", "t", "tcblran", 1, tc_start_epoch=50, discretization="euler")
-    _write_run(tmp_path / "b", "e", "tcblran", 1, tc_start_epoch=0, discretization="expm")
+    _write_run(tmp_path / "b", "y", "tcblran_plus", 1, experiment="traj4")
+    _write_run(tmp_path / "b", "z", "tcblran", 1, experiment="steps2400")
+    _write_run(tmp_path / "b", "t", "tcblran", 1, experiment="tc50")
     runs = data_seeds.collect([tmp_path / "a", tmp_path / "b"])
     assert set(runs) == {("vdp", "clean", "tcblran"), ("vdp", "clean", "tcblran_plus+traj4"),
-                         ("vdp", "clean", "tcblran+steps2400"), ("vdp", "clean", "tcblran+tc50"),
-                         ("vdp", "clean", "tcblran+expm")}
+                         ("vdp", "clean", "tcblran+steps2400"), ("vdp", "clean", "tcblran+tc50")}
     assert sorted(runs[("vdp", "clean", "tcblran")]) == [0, 1]
     _write_run(tmp_path / "c", "x", "tcblran", 1)
     with pytest.raises(ValueError, match="two runs of vdp/clean/tcblran with data seed 1"):

@@ -1,31 +1,9 @@
-"""The benchmark's instruments: call spans, compile events, CPU accounting and peak memory."""
-
-import types
+"""The benchmark's instruments: CPU accounting, peak memory and the machine."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from tcblran_bench import instruments
-
-
-def test_spy_records_every_call_and_restores_the_function():
-    module = types.SimpleNamespace(double=lambda x: 2 * x)
-    original = module.double
-    with instruments.spy(module, "double") as spans:
-        assert module.double(3) == 6 and module.double(4) == 8
-    assert module.double is original
-    assert len(spans) == 2 and all(end >= start for start, end in spans) and spans[0][1] <= spans[1][0]
-
-
-def test_compile_clock_sees_a_new_compile_and_not_a_cached_call():
-    f = jax.jit(lambda x: jnp.sin(x) * 3.0 + x.shape[0])
-    with instruments.compile_clock() as first:
-        f(np.arange(7.0)).block_until_ready()
-    with instruments.compile_clock() as again:
-        f(np.arange(7.0)).block_until_ready()
-    assert first and all(seconds >= 0 for _, seconds in first)
-    assert not again
 
 
 def test_cpu_meter_counts_this_process_busy_time():

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from tcblran_studies import plots
+from tcblran_studies.grid import NOISES, PAPER_MODELS, SYSTEMS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-SYSTEMS = ("pendulum", "vdp", "duffing")
 
 
 def assert_written(paths, stem):
@@ -18,10 +18,10 @@ def assert_written(paths, stem):
 
 
 def make_errors(seed=0, n=30):
-    """Every system x noise x model, log-normal errors; pendulum/20db/blran has 2 inf and 1 NaN."""
+    """Every system x noise x paper model, log-normal errors; pendulum/20db/blran has 2 inf and 1 NaN."""
     rng = np.random.default_rng(seed)
-    errors = {s: {noise: {m: np.exp(rng.normal(-3 + i, 1.0, n)) for i, m in enumerate(plots.MODELS)}
-                  for noise in plots.NOISES} for s in SYSTEMS}
+    errors = {s: {noise: {m: np.exp(rng.normal(-3 + i, 1.0, n)) for i, m in enumerate(PAPER_MODELS)}
+                  for noise in NOISES} for s in SYSTEMS}
     errors["pendulum"]["20db"]["blran"][:3] = [np.inf, np.nan, np.inf]
     return errors
 
@@ -55,7 +55,7 @@ def test_error_boxplots_writes_png_and_pdf_for_all_systems_and_noises(tmp_path):
 
 def test_error_boxplots_layout_and_dropped_annotation():
     fig = plots.error_boxplots_figure(make_errors())
-    assert len(fig.axes) == len(SYSTEMS) * len(plots.NOISES)
+    assert len(fig.axes) == len(SYSTEMS) * len(NOISES)
     titles = [ax.get_title() for ax in fig.axes]
     assert titles[:2] == ["pendulum, clean", "pendulum, 20 dB SNR"] and titles[-1] == "duffing, 20 dB SNR"
     assert all(ax.get_yscale() == "log" for ax in fig.axes)
@@ -68,11 +68,11 @@ def test_error_boxplots_layout_and_dropped_annotation():
 
 
 def test_error_boxplots_peers_are_dashed_lines_with_a_legend(tmp_path):
-    peers = {s: {noise: {"DMDc": 0.3, "eDMDc": 0.05} for noise in plots.NOISES} for s in SYSTEMS}
+    peers = {s: {noise: {"DMDc": 0.3, "eDMDc": 0.05} for noise in NOISES} for s in SYSTEMS}
     peers["vdp"]["clean"]["DMDc"] = np.inf  # a non-finite peer is skipped, not drawn
     fig = plots.error_boxplots_figure(make_errors(), peers=peers)
     dashed = [ln for ax in fig.axes for ln in ax.get_lines() if ln.get_linestyle() == "--"]
-    assert len(dashed) == 2 * len(SYSTEMS) * len(plots.NOISES) - 1
+    assert len(dashed) == 2 * len(SYSTEMS) * len(NOISES) - 1
     assert [t.get_text() for t in fig.legends[0].get_texts()] == ["DMDc", "eDMDc"]
     stem = tmp_path / "fig4"
     assert_written(plots.error_boxplots(make_errors(), stem, peers=peers), stem)

@@ -70,6 +70,25 @@ def test_01_a_recorded_target_is_refused_without_importing_it(finished, tmp_path
         sys.path.remove(str(tmp_path))
 
 
+def test_01_the_studies_refuse_a_recorded_target(finished, tmp_path):
+    from tcblran_studies import ablation, data_seeds
+
+    marker = tmp_path / "imported"
+    (tmp_path / "evil_mod2.py").write_text(f"open({str(marker)!r}, 'w').close()\nmake = print\n")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        run = _copy_run(finished[0], tmp_path / "run")
+        results = json.loads((run / "results.json").read_text())
+        results["config"]["system"]["_target_"] = "evil_mod2.make"
+        (run / "results.json").write_text(json.dumps(results))
+        for study in (ablation.ablate_run, data_seeds.validation_scores):
+            with pytest.raises(ConfigError, match="--allow-target evil_mod2.make"):
+                study(str(run))
+        assert not marker.exists()
+    finally:
+        sys.path.remove(str(tmp_path))
+
+
 def test_01_an_allowed_target_is_used(finished):
     _, results = finished
     doctored = json.loads(json.dumps(results))

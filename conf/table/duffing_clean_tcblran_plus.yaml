@@ -1,15 +1,8 @@
 # @package _global_
-# Paper Table I, column duffing / clean / tcblran_plus (tcblran values).
+# Paper Table I, column duffing / clean / tcblran_plus: the tcblran column's values.
+defaults:
+  - duffing_clean_tcblran
+  - _self_
+
 table:
   column: duffing_clean_tcblran_plus
-model:
-  hidden: 128
-  latent_dim: 12
-  k_m: 12
-  k_tm: 2
-  gamma_id: 1.0
-  gamma_fwd: 2.0
-  gamma_tc: 0.5
-train:
-  batch_size: 32
-  weight_decay: 0.01

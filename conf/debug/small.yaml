@@ -1,0 +1,11 @@
+# @package _global_
+# A small, fast configuration of the real pipeline (2 seeds, narrow networks, one peer), for tests
+# and a quick look: python -m experiments.run +debug=small train.epochs=10
+train:
+  seeds: 2
+model:
+  hidden: 16
+run:
+  log_every: 5
+  checkpoint_every: 5
+peers: [dmdc]

@@ -1,0 +1,84 @@
+"""Every config composes and validates: the grid, the named variants and the debug config."""
+
+import os
+
+import pytest
+
+from tcblran_jax import config as config_lib
+from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
+
+from tests.helpers import REPO
+
+CONF_DIR = os.path.join(REPO, "conf")
+
+CELLS = [(s, n, m) for s in SYSTEMS for n in NOISES for m in MODELS]
+EXPERIMENTS = {  # conf/experiment/NAME.yaml -> (field, value) it sets
+    "stab": ("model.gamma_stab", 1.0),
+    "steps2400": ("train.steps", 2400),
+    "steps9600": ("train.steps", 9600),
+    "tc50": ("model.tc_start_epoch", 50),
+    "traj2": ("data.train_trajectories", 2),
+    "traj4": ("data.train_trajectories", 4),
+}
+PLUS_OPTIONS = ("name", "gamma_stab", "stab_radius", "ensemble")  # what tcblran_plus adds to tcblran
+
+
+def _field(cfg, dotted: str):
+    for name in dotted.split("."):
+        cfg = getattr(cfg, name)
+    return cfg
+
+
+def _group(name: str) -> set[str]:
+    return {f[: -len(".yaml")] for f in os.listdir(os.path.join(CONF_DIR, name)) if f.endswith(".yaml")}
+
+
+@pytest.mark.parametrize("system,noise,model", CELLS)
+def test_every_grid_cell_composes_with_its_table_column(compose, system, noise, model):
+    cfg = config_lib.validate(compose([f"system={system}", f"noise={noise}", f"model={model}"]))
+    assert (cfg.system.name, cfg.noise.name, cfg.model.name) == (system, noise, model)
+    assert cfg.table == {"column": f"{system}_{noise}_{model}"} and cfg.experiment is None
+
+
+@pytest.mark.parametrize("system,noise", [(s, n) for s in SYSTEMS for n in NOISES])
+def test_tcblran_plus_is_the_tcblran_column_plus_its_options(compose, system, noise):
+    plus, tc = (config_lib.recorded(compose([f"system={system}", f"noise={noise}", f"model={m}"]))
+                for m in ("tcblran_plus", "tcblran"))
+    assert plus.pop("table") == {"column": f"{system}_{noise}_tcblran_plus"}
+    assert tc.pop("table") == {"column": f"{system}_{noise}_tcblran"}
+    for options in (plus["model"], tc["model"]):
+        for name in PLUS_OPTIONS:
+            options.pop(name)
+    assert plus == tc
+
+
+def test_every_experiment_file_is_checked():
+    assert _group("experiment") == set(EXPERIMENTS)
+
+
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_an_experiment_sets_its_option_and_records_its_name(compose, name):
+    field, value = EXPERIMENTS[name]
+    default = _field(config_lib.validate(compose([])), field)
+    cfg = config_lib.validate(compose([f"+experiment={name}"]))
+    assert cfg.experiment == name and _field(cfg, field) == value != default
+    assert config_lib.recorded(cfg)["experiment"] == name  # in results.json and the fingerprint
+    over_table = config_lib.validate(compose(["system=vdp", "noise=20db", "model=tcblran_plus", f"+experiment={name}"]))
+    assert _field(over_table, field) == value and over_table.table["column"] == "vdp_20db_tcblran_plus"
+
+
+def test_the_debug_config_is_small_and_takes_further_overrides(compose):
+    cfg = config_lib.validate(compose(["+debug=small"]))
+    assert (cfg.train.seeds, cfg.model.hidden, cfg.run.log_every, cfg.run.checkpoint_every) == (2, 16, 5, 5)
+    assert cfg.peers == ["dmdc"] and cfg.experiment is None
+    more = config_lib.validate(compose(["+debug=small", "+experiment=tc50", "system=vdp", "train.epochs=10",
+                                        "model.hidden=8"]))
+    assert (more.train.epochs, more.model.hidden, more.model.tc_start_epoch, more.train.seeds) == (10, 8, 50, 2)
+    assert more.train.batch_size == 64  # the vdp table column still applies
+
+
+def test_the_beyond_steps_name_existing_experiments():
+    from experiments import beyond
+
+    named = {a.split("=", 1)[1] for step in beyond.commands() for a in step if a.startswith("+experiment=")}
+    assert named == _group("experiment")

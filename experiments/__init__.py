@@ -11,6 +11,8 @@ import os as _os
 
 from tcblran_studies.machine import usable_cores
 
+CONF_DIR = _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "conf")  # the Hydra configs, installed with the package
+
 if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""):
     _count = max(1, min(usable_cores(), 8))
     _os.environ["XLA_FLAGS"] = (

@@ -3,22 +3,47 @@
     python -m experiments.predict run_dir=DIR input=IN.npz output=OUT.npz
 
 `IN.npz` holds raw initial observations `y0 (N, n)` and inputs `u (N, K, m)`; `OUT.npz` gets
-`y (S, N, K+1, n)` for the S seeds and `y_mean (N, K+1, n)` over the seeds that did not diverge,
-in the same raw units as the input.
+`y (S, N, K+1, n)` for the S seeds, `y_mean` and `y_median (N, K+1, n)` over the seeds that did
+not diverge, `seeds_in_mean` and `warnings`, in the same raw units as the input.
 """
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
-import sys
+import dataclasses
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import inference
 from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
 
 
+@dataclasses.dataclass
+class PredictConfig:
+    run_dir: str = MISSING  # a finished run's folder
+    input: str = MISSING  # IN.npz
+    output: str = MISSING  # OUT.npz (not the input, not in a run folder in use)
+    debug: bool = False  # tracebacks instead of one-line errors
+
+
+ConfigStore.instance().store(name="predict_schema", node=PredictConfig)
+
+
+def arguments(cfg) -> dict:
+    """The three paths; a missing one is a `ConfigError` naming it."""
+    missing = [k for k in ("run_dir", "input", "output") if OmegaConf.is_missing(cfg, k)]
+    if missing:
+        raise ConfigError(f"missing argument(s) {[k + '=...' for k in missing]}")
+    return {k: cfg[k] for k in ("run_dir", "input", "output")}
+
+
+@hydra.main(config_path="conf_tools", config_name="predict", version_base="1.3")
 @refuse_bad_input
-def main(argv: list[str]) -> None:
-    inference.run(inference.parse_args(argv))
+def main(cfg) -> None:
+    inference.run(arguments(cfg))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -32,8 +32,8 @@ def main(argv=None) -> int:
         sweep = [
             sys.executable, "-m", "experiments.run", "-m",
             f"system={args.systems}", f"noise={args.noises}", f"model={args.models}",
-            "run.resume=true", f"run.out_dir={args.out}/runs/${{system.name}}_${{noise.name}}_${{model.name}}",
-            f"hydra.sweep.dir={args.out}/multirun", *overrides,
+            "run.resume=true", f"hydra.sweep.dir={args.out}/runs",
+            "hydra.sweep.subdir='${system.name}_${noise_label:${noise.snr_db}}_${model.name}'", *overrides,
         ]
         rc = subprocess.call(sweep)
         if rc != 0:

@@ -1,13 +1,15 @@
-"""Train and evaluate one configuration: `python -m experiments.run system=vdp noise=20db`.
+"""Train and evaluate one configuration into one folder: `python -m experiments.run system=vdp noise=20db`.
 
 This file is intentionally kept short: all logic lives in `tcblran_jax.run`.
 """
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
+import dataclasses
 import os
 
 import hydra
+import jax
 from hydra.core.hydra_config import HydraConfig
 
 from tcblran_jax import config as config_lib
@@ -18,11 +20,22 @@ from tcblran_studies import plots
 config_lib.register()
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+def share_cores(cfg: config_lib.Config) -> config_lib.Config:
+    """Under a launcher that runs `n_jobs` jobs at once, a job's seed mesh gets its share of the host
+    devices (unless `run.devices` says otherwise)."""
+    n_jobs = HydraConfig.get().launcher.get("n_jobs")
+    if cfg.run.devices is not None or not n_jobs:
+        return cfg
+    jobs = experiments.usable_cores() if n_jobs < 0 else n_jobs
+    devices = max(1, jax.local_device_count() // jobs)
+    return dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, devices=devices))
+
+
+@hydra.main(config_path="conf", config_name="config", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
-    typed = config_lib.validate(config_lib.to_config(cfg))
-    out_dir = typed.run.out_dir or HydraConfig.get().runtime.output_dir
+    typed = share_cores(config_lib.validate(config_lib.to_config(cfg)))
+    out_dir = HydraConfig.get().runtime.output_dir  # hydra.run.dir, or the sweep's subdir
     results = run_lib.train_and_evaluate(typed, out_dir)
     if "evaluation" in results:
         plots.run_error_vs_time(results, os.path.join(out_dir, "error_vs_time"))

@@ -43,7 +43,7 @@ from tcblran_jax.cli import refuse_bad_input
 from tcblran_studies.grid import NOISES, PAPER_MODELS, SYSTEMS
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), os.pardir))
-CONF_DIR = os.path.join(REPO, "conf")
+from experiments import CONF_DIR  # noqa: E402
 SETTINGS = {  # the paper settings whose step time is measured
     "pendulum": ("system=pendulum", "noise=clean", "model=tcblran"),
     "vdp": ("system=vdp", "noise=clean", "model=tcblran"),
@@ -444,7 +444,7 @@ def cache_probe(overrides, epochs: int) -> dict:
         env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(tmp, "cache"))
         for label in ("cold", "warm"):
             run_dir = os.path.join(tmp, label)
-            command = [sys.executable, "-m", "experiments.run", f"run.out_dir={run_dir}", f"train.epochs={epochs}",
+            command = [sys.executable, "-m", "experiments.run", f"hydra.run.dir={run_dir}", f"train.epochs={epochs}",
                        f"run.log_every={epochs}", *overrides]
             subprocess.run(command, cwd=REPO, env=env, check=True, capture_output=True)
             timing = json.loads(read_text(os.path.join(run_dir, run_lib.TIMING)))

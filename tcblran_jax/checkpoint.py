@@ -56,6 +56,7 @@ def read_json(path: str) -> dict:
         return {}
 
 
+CHECKPOINTS = "checkpoints"  # a run folder's checkpoint folder
 DIGEST = "tcblran.sha256"  # in each step folder: the SHA-256 of every other file in it
 UNREADABLE = "checkpoints.unreadable"  # beside the checkpoints: the ones set aside
 
@@ -75,6 +76,10 @@ def folder_digest(folder: str) -> str:
     return h.hexdigest()
 
 
+def _cast_like(like: Any, tree: Any) -> Any:
+    return jax.tree.map(lambda ref, x: np.asarray(x, dtype=np.asarray(ref).dtype), like, tree)
+
+
 class Checkpoints:
     """An orbax `CheckpointManager` keyed by epoch, holding `{"state", "meta"}`.
 
@@ -90,13 +95,13 @@ class Checkpoints:
         )
         self._manager = ocp.CheckpointManager(os.path.abspath(directory), options=options)
 
-    def save(self, epoch: int, state: Any, meta: dict) -> None:
-        state = jax.tree.map(np.asarray, state)
-        self._manager.save(
-            epoch,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
-            force=True,
-        )
+    def save(self, epoch: int, state: Any, meta: dict, params: Any = None) -> None:
+        """Save `state` and `meta` at `epoch`, and `params` as an item of its own (what a loaded
+        model reads: no optimiser state)."""
+        items = {"state": ocp.args.StandardSave(jax.tree.map(np.asarray, state)), "meta": ocp.args.JsonSave(meta)}
+        if params is not None:
+            items["params"] = ocp.args.StandardSave(jax.tree.map(np.asarray, params))
+        self._manager.save(epoch, args=ocp.args.Composite(**items), force=True)
         self._manager.wait_until_finished()
         step = self._step_dir(epoch)
         write_atomic(os.path.join(step, DIGEST), folder_digest(step))
@@ -133,8 +138,14 @@ class Checkpoints:
             epoch,
             args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
         )
-        state = jax.tree.map(lambda ref, x: np.asarray(x, dtype=np.asarray(ref).dtype), like, out["state"])
-        return state, dict(out["meta"])
+        return _cast_like(like, out["state"]), dict(out["meta"])
+
+    def restore_params(self, epoch: int, like: Any) -> Any:
+        """Restore only the verified `params` item saved at `epoch`, in the structure of `like`."""
+        self.verify(epoch)
+        abstract = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), like)
+        out = self._manager.restore(epoch, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
+        return _cast_like(like, out["params"])
 
     def set_aside(self, epoch: int) -> str:
         """Move an unreadable checkpoint out of the manager's folder (kept for inspection)."""

@@ -32,7 +32,7 @@ def refuse_bad_input(fn):
         try:
             return fn(*args, **kwargs)
         except BAD_INPUT as err:
-            if os.environ.get("TCBLRAN_DEBUG") or "run.debug=true" in sys.argv:
+            if os.environ.get("TCBLRAN_DEBUG") or {"run.debug=true", "debug=true"} & set(sys.argv):
                 raise
             logging.getLogger("tcblran_jax").debug("bad input", exc_info=True)
             print(f"error: {one_line(err)}", file=sys.stderr, flush=True)

@@ -9,13 +9,13 @@ outside the recorded config and its fingerprint.
 from __future__ import annotations
 
 import dataclasses
-import enum
 import math
 from dataclasses import field
 from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Split
 from tcblran_jax.losses import LossWeights
 from tcblran_jax.model import Discretization, ModelSpec
 from tcblran_jax.peers import PEERS
@@ -26,33 +26,6 @@ class ConfigError(ValueError):
     """A configuration that cannot run, naming the field and what is allowed."""
 
 
-class EvalICs(enum.StrEnum):
-    """Where the evaluation initial conditions come from: the dataset's tail (the paper) or the fit window's."""
-
-    dataset_tail = "dataset_tail"
-    window_tail = "window_tail"
-
-
-class Split(enum.StrEnum):
-    test = "test"
-    validation = "validation"
-
-
-class Ensemble(enum.StrEnum):
-    """The headline prediction: each seed, or the seeds' mean or element-wise median."""
-
-    none = "none"
-    mean = "mean"
-    median = "median"
-
-
-class Batching(enum.StrEnum):
-    """Seeds on one device: batched by `vmap`, or one after another by `lax.map`."""
-
-    vmap = "vmap"
-    map = "map"
-
-
 def _default(cls, name: str):
     return cls.__dataclass_fields__[name].default
 
@@ -60,8 +33,8 @@ def _default(cls, name: str):
 @dataclasses.dataclass
 class SystemConfig:
     name: str = "pendulum"
-    _target_: Optional[str] = None  # "module.factory" returning a ControlAffineSystem
-    params: dict[str, float] = field(default_factory=dict)
+    _target_: Optional[str] = None  # "module.factory" returning a ControlAffineSystem: hydra.utils.instantiate
+    params: dict[str, Any] = field(default_factory=dict)  # the built-in system's, or _target_'s, keyword arguments
     dt: float = 0.1
     num_samples: int = 2200
     x0: list[float] = field(default_factory=lambda: [0.8, 0.0])
@@ -128,7 +101,6 @@ class TrainConfig:
 class RunConfig:
     """How this process runs: nothing here changes the numbers."""
 
-    out_dir: Optional[str] = None  # None: the Hydra run directory
     resume: bool = False  # continue from the folder's checkpoints
     overwrite: bool = False  # replace what an earlier run left in the folder (a finished run too)
     debug: bool = False  # tracebacks instead of one-line errors
@@ -136,6 +108,7 @@ class RunConfig:
     checkpoint_every: int = 100  # epochs between checkpoints
     devices: Optional[int] = None  # None: every local device that divides the seed count
     batching: Optional[Batching] = None  # None: devices.default_batching
+    loggers: list[Logger] = field(default_factory=lambda: [Logger.jsonl])  # e.g. +logger=tensorboard
 
 
 @dataclasses.dataclass
@@ -151,11 +124,17 @@ class Config:
     peers: list[str] = field(default_factory=lambda: list(PEERS))  # the classical peers to fit and score
 
 
+def noise_label(snr_db: float | None) -> str:
+    """What a run's noise is, for folder names: `clean`, or the SNR as `20db`, `10db`, `2.5db`."""
+    return "clean" if snr_db is None else f"{snr_db:g}db"
+
+
 def register() -> None:
-    """Register the schema so that `conf/config.yaml` composes onto it."""
+    """Register the schema (so `experiments/conf/config.yaml` composes onto it) and `noise_label`."""
     from hydra.core.config_store import ConfigStore
 
     ConfigStore.instance().store(name="schema", node=Config)
+    OmegaConf.register_new_resolver("noise_label", noise_label, replace=True)
 
 
 def to_config(cfg: DictConfig | Config | dict) -> Config:
@@ -204,9 +183,10 @@ def _need(ok: bool, message: str) -> None:
 def _validate_system(cfg: Config) -> None:
     s, d = cfg.system, cfg.data
     if s.name == "from_file":
-        _need(bool(d.path), "system=from_file needs data.path=FILE.npz")
+        _need(bool(d.path), "system=from_file needs data.path=FILE.npz (or a folder of .npz files)")
         _need(d.train_trajectories == 1,
-              "data.train_trajectories > 1 needs a simulated system (system=from_file reads one trajectory)")
+              "data.train_trajectories > 1 needs a simulated system: system=from_file trains on the episodes of "
+              "its file (y (E, T, n) with u (E, T-1, m), or y_0, u_0, y_1, u_1, ...)")
         return
     _need(s.name in SYSTEMS or bool(s._target_),
           f"system.name={s.name!r}; allowed: {sorted(SYSTEMS) + ['from_file']} or a system._target_")

@@ -10,37 +10,38 @@ import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import folder as folder_lib
-from tcblran_jax import run as run_lib
+from tcblran_jax import loading
 from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError
 from tcblran_jax.files import numeric, read_npz, validate_rollout_inputs
 
 log = logging.getLogger("tcblran_jax")
 
-_KEYS = ("run_dir", "input", "output")
 
+def load_inputs(path: str, obs_dim: int, input_dim: int, *, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`y0 (N, n)` and `u (N, K, m)` from an `.npz`, checked against the run's dimensions.
 
-def parse_args(argv: list[str]) -> dict:
-    """`key=value` arguments, Hydra style; all of run_dir, input and output are required."""
-    args = {}
-    for a in argv:
-        key, sep, value = a.partition("=")
-        if not sep or key not in _KEYS:
-            raise ConfigError(f"argument {a!r}: expected one of {[k + '=...' for k in _KEYS]}")
-        args[key] = value
-    missing = [k for k in _KEYS if k not in args]
-    if missing:
-        raise ConfigError(f"missing argument(s) {[k + '=...' for k in missing]}")
-    return args
-
-
-def load_inputs(path: str, obs_dim: int, input_dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """`y0 (N, n)` and `u (N, K, m)` from an `.npz`, checked against the run's dimensions."""
-    arrays = read_npz(path, "input")
+    The input holds `y0` and `u`, or is an episode file (or folder) in a training file's forms: each
+    episode is predicted from its first sample under its inputs (episodes of one length only). With
+    `dt`, an episode file's sampling step must equal it.
+    """
+    folder = os.path.isdir(path)
+    arrays = {} if folder else read_npz(path, "input")
+    if "y0" in arrays and ("y" in arrays or "y_0" in arrays):
+        raise DataError("input: give y0 and u, or episodes y and u (or y_0, u_0, ...), not both")
+    if folder or "y" in arrays or "y_0" in arrays:
+        episodes = (episodes_lib.load_episodes(path, label="input", need_time=False) if folder
+                    else episodes_lib.parse_episodes(arrays, need_time=False))
+        if dt is not None and episodes.dt is not None and abs(episodes.dt - dt) > 1e-9 * dt:
+            raise DataError(f"input: sampling step {episodes.dt:.9g} differs from the run's dt={dt:.9g}")
+        y0, u = episodes_lib.rollout_inputs(episodes)
+        validate_rollout_inputs(y0, u, obs_dim, input_dim, names=("y", "u"))
+        return y0, u
     for k in ("y0", "u"):
         if k not in arrays:
-            raise DataError(f"input: missing array {k!r}; need y0 (N, n) and u (N, K, m)")
+            raise DataError(f"input: missing array {k!r}; need y0 (N, n) and u (N, K, m), or episodes y and u")
     y0, u = numeric("y0", arrays["y0"]), numeric("u", arrays["u"])
     validate_rollout_inputs(y0, u, obs_dim, input_dim)
     return y0, u
@@ -74,11 +75,11 @@ def ensemble_members(y: np.ndarray, diverged: set[int]) -> tuple[list[int], list
 
 
 def run(args: dict) -> dict:
-    check_output(args["output"], (args["input"], os.path.join(args["run_dir"], run_lib.RESULTS)))
-    spec, params, scaler, results = run_lib.load_run(args["run_dir"])
-    y0, u = load_inputs(args["input"], spec.obs_dim, spec.input_dim)
-    y = eval_lib.predict(spec, params, scaler, y0, u, reencode_every=results["config"]["model"]["reencode_every"])
-    kept, warnings = ensemble_members(y, {d["seed"] for d in results["diverged"]})
+    check_output(args["output"], (args["input"], os.path.join(args["run_dir"], loading.RESULTS)))
+    model = loading.load_run(args["run_dir"])
+    y0, u = load_inputs(args["input"], model.obs_dim, model.input_dim, dt=model.dt)
+    y = eval_lib.predict(model.spec, model.params, model.scaler, y0, u, reencode_every=model.reencode_every)
+    kept, warnings = ensemble_members(y, {s for s, diverged in enumerate(model.diverged) if diverged})
     for line in warnings:
         log.warning("%s", line)
     with np.errstate(invalid="ignore", over="ignore"):

@@ -20,19 +20,22 @@ from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import files as files_lib
 from tcblran_jax import folder as folder_lib
+from tcblran_jax import loading as loading_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax import systems as systems_lib
 from tcblran_jax import train as train_lib
 from tcblran_jax import trainer as trainer_lib
 from tcblran_jax import windows as windows_lib
+from tcblran_jax.choices import Ensemble
 
 log = logging.getLogger("tcblran_jax")
 logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
 
-RESULTS = "results.json"
+RESULTS = loading_lib.RESULTS
 TIMING = "timing.json"
 CONFIG = "config.yaml"
 
@@ -41,10 +44,14 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
     """The dataset of a config (data seed `data.seed`), for `split` (default `data.split`)."""
     s, d = cfg.system, cfg.data
     key = jax.random.key(d.seed)
-    if s.name == "from_file":
-        return files_lib.file_dataset(
+    if s.name == "from_file":  # episodes: see files.file_dataset; validation holds out the last one
+        if (split or d.split) == "validation" and d.split != "validation":
+            raise config_lib.ConfigError("a from_file run with data.split=test trained on every episode: it has no "
+                                         "validation split (train with data.split=validation)")
+        return episodes_lib.file_dataset(
             d.path, key=key, n_train=s.n_train, snr_db=cfg.noise.snr_db,
             per_channel_scaling=d.per_channel_scaling, min_samples=max(cfg.model.k_m, cfg.model.k_tm) + 1,
+            split=split or d.split, eval_steps=d.eval_steps,
         )
     try:
         system = systems_lib.make_system(s.name, s.params, s._target_)
@@ -78,9 +85,11 @@ def loss_weights(cfg: config_lib.Config, dataset: data_lib.Dataset) -> losses_li
 
 
 def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.StepConfig:
-    n_train = dataset.y_train.shape[0]
-    config_lib.check_window(cfg, n_train, f"the {n_train} training samples of the data")
-    blocks = len(dataset.train_trajectories) * windows_lib.num_blocks(n_train, cfg.train.batch_size)
+    lengths = [y.shape[0] for y, _ in dataset.train_trajectories]
+    n_train = min(lengths)
+    where = "the data" if len(set(lengths)) == 1 else "the shortest training episode"
+    config_lib.check_window(cfg, n_train, f"the {n_train} training samples of {where}")
+    blocks = sum(windows_lib.num_blocks(y.shape[0], cfg.train.batch_size) for y, _ in dataset.train_trajectories)
     return _same_named(train_lib.StepConfig, cfg.train, spec=model_spec(cfg, dataset),
                        weights=loss_weights(cfg, dataset), num_blocks=blocks, tc_start_epoch=cfg.model.tc_start_epoch,
                        decay_epochs=tuple(cfg.train.decay_epochs))
@@ -107,7 +116,7 @@ def data_record(dataset: data_lib.Dataset) -> dict:
 def evaluation(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train_lib.TrainState) -> dict:
     """The learned model's scores on the evaluation set, with the configured headline."""
     out = eval_lib.evaluate(spec, state.params, dataset, state.diverged, reencode_every=cfg.model.reencode_every)
-    if cfg.model.ensemble != config_lib.Ensemble.none:  # the configured headline: one ensemble prediction per IC
+    if cfg.model.ensemble != Ensemble.none:  # the configured headline: one ensemble prediction per IC
         out["headline"] = out["ensemble"][cfg.model.ensemble.value]["summary"]
     return out
 
@@ -121,7 +130,8 @@ def log_scores(cfg: config_lib.Config, dataset: data_lib.Dataset, results: dict)
         log.info("  peer %-21s mean %.4g median %.4g", name, nan(peer["summary"]["mean"]), nan(peer["summary"]["median"]))
 
 
-PRODUCED = (RESULTS, TIMING, CONFIG, trainer_lib.METRICS, trainer_lib.CHECKPOINTS, ckpt_lib.UNREADABLE)
+PRODUCED = (RESULTS, TIMING, CONFIG, trainer_lib.METRICS, trainer_lib.CHECKPOINTS, ckpt_lib.UNREADABLE, "metrics.csv",
+            "tensorboard")
 
 
 def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
@@ -161,20 +171,6 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
     return results
 
 
-def read_results(run_dir: str) -> dict:
-    """The `results.json` of a finished run; a folder without one, or a torn one, is a `ConfigError`."""
-    path = os.path.join(run_dir, RESULTS)
-    if not os.path.isfile(path):
-        raise config_lib.ConfigError(f"run_dir={run_dir!r} holds no {RESULTS}: is it a finished run?")
-    try:
-        with open(path) as f:
-            results = json.load(f)
-        results["config"], results["data"]
-    except (OSError, ValueError, KeyError, TypeError):
-        raise config_lib.ConfigError(f"{path} is not a readable results file") from None
-    return results
-
-
 def recorded_config(results: dict, allowed_targets=()) -> config_lib.Config:
     """The config a run folder records, read as untrusted input: a `system._target_` it names is
     refused (it would import and run that code) unless listed in `allowed_targets`."""
@@ -195,21 +191,7 @@ def rebuild_dataset(results: dict, split: str | None = None, allowed_targets=())
 
 
 def load_run(run_dir: str):
-    """A finished run's `(spec, stacked params, scaler, results)` from its results and last checkpoint."""
-    results = read_results(run_dir)
-    cfg = config_lib.to_config(results["config"])  # builds no system: imports nothing it names
-    info = results["data"]
-    shapes = data_lib.Dataset(  # only the shapes and dt matter for the model spec
-        y_train=np.zeros((info["n_train"], info["obs_dim"])), u_train=np.zeros((info["n_train"] - 1, info["input_dim"])),
-        scaler=data_lib.Scaler(np.asarray(info["scaler"]["low"]), np.asarray(info["scaler"]["span"])),
-        state_basis=np.eye(info["obs_dim"]), dt=info["dt"], eval_y=None, eval_u=None, info=info,
-    )
-    step_cfg = step_config(cfg, shapes)
-    like = trainer_lib.fresh_state(cfg, step_cfg)
-    ckpts = ckpt_lib.Checkpoints(os.path.join(run_dir, trainer_lib.CHECKPOINTS))
-    epoch = ckpts.latest_epoch()
-    if epoch is None:
-        raise config_lib.ConfigError(f"run_dir={run_dir!r} has no checkpoint")
-    state, _ = ckpts.restore(epoch, jax.tree.map(np.asarray, like)._asdict())
-    ckpts.close()
-    return step_cfg.spec, state["params"], shapes.scaler, results
+    """A finished run's `(spec, stacked params, scaler, results)`: the pieces of `loading.load_run`'s model."""
+    results = loading_lib.read_results(run_dir)
+    model = loading_lib.from_run(run_dir, results)
+    return model.spec, model.params, model.scaler, results

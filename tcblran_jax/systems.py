@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 from typing import Any, Callable, Mapping
 
 import diffrax
@@ -75,20 +74,28 @@ SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
 }
 
 
+def _instantiate(target: str, params: dict):
+    """`hydra.utils.instantiate({"_target_": target, **params})`: import `target`, call it with
+    `params` (nested `_target_`s instantiated too); its failure is one `ValueError` line."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+
+    try:
+        return instantiate({"_target_": target, **params})
+    except InstantiationException as err:
+        cause = err.__cause__ or err
+        what = "cannot be imported" if isinstance(cause, (ImportError, AttributeError)) or "Error locating target" in str(err) else "failed"
+        raise ValueError(f"system._target_={target!r} {what} with system.params={params}: "
+                         f"{type(cause).__name__}: {str(cause).splitlines()[0] if str(cause) else ''}") from None
+    except Exception as err:  # the user's code: its failure, in one line
+        raise ValueError(f"system._target_={target!r} failed with system.params={params}: {type(err).__name__}: {err}") from None
+
+
 def make_system(name: str, params: Mapping[str, Any] | None = None, target: str | None = None) -> ControlAffineSystem:
     """A built-in system by name, or a user's from `target` ("module.attr" returning a system)."""
     params = dict(params or {})
     if target:
-        module_name, _, attr = target.rpartition(".")
-        try:
-            factory = getattr(importlib.import_module(module_name), attr)
-        except (ImportError, AttributeError, ValueError) as err:
-            raise ValueError(f"system._target_={target!r} cannot be imported: {err}") from None
-        try:
-            system = factory(**params)
-        except Exception as err:  # the user's code: its failure, in one line
-            raise ValueError(f"system._target_={target!r} failed with system.params={params}: "
-                             f"{type(err).__name__}: {err}") from None
+        system = _instantiate(target, params)
         if not isinstance(system, ControlAffineSystem):
             raise ValueError(f"system._target_={target!r} returned {type(system).__name__}, not ControlAffineSystem")
         return system

@@ -20,6 +20,7 @@ import numpy as np
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import devices as devices_lib
+from tcblran_jax import loggers as loggers_lib
 from tcblran_jax import train as train_lib
 from tcblran_jax import windows as windows_lib
 from tcblran_jax.data import Dataset
@@ -27,7 +28,7 @@ from tcblran_jax.data import Dataset
 log = logging.getLogger("tcblran_jax")
 
 METRICS = "metrics.jsonl"
-CHECKPOINTS = "checkpoints"
+CHECKPOINTS = ckpt_lib.CHECKPOINTS
 
 
 @dataclasses.dataclass
@@ -176,19 +177,23 @@ def metric_lines(metrics: dict, first_epoch: int, step_cfg: train_lib.StepConfig
 
 
 def log_chunk(epoch: int, plan: Plan, metrics: dict, state, chunk_epochs: int, seconds: float) -> None:
+    """The progress line: epochs done, the loss over seeds, steps/s and the time left at that pace."""
     loss = np.asarray(metrics["loss"][:, -1])
     median = lambda k: float(np.nanmedian(np.asarray(metrics[k][:, -1])))
+    steps_per_s = chunk_epochs * plan.step_cfg.num_blocks / max(seconds, 1e-9)
+    eta_s = (plan.epochs - epoch) * plan.step_cfg.num_blocks / steps_per_s
     log.info(
-        "epoch %4d/%d  loss median %.4g [%.4g, %.4g]  id %.3g fwd %.3g tc %.3g  %.0f steps/s  diverged %d",
+        "epoch %4d/%d  loss median %.4g [%.4g, %.4g]  id %.3g fwd %.3g tc %.3g  %.0f steps/s  ETA %.0f s  diverged %d",
         epoch, plan.epochs, np.nanmedian(loss), np.nanmin(loss), np.nanmax(loss),
-        median("loss/id"), median("loss/fwd"), median("loss/tc"),
-        chunk_epochs * plan.step_cfg.num_blocks / max(seconds, 1e-9), int(np.asarray(state.diverged).sum()),
+        median("loss/id"), median("loss/fwd"), median("loss/tc"), steps_per_s, eta_s,
+        int(np.asarray(state.diverged).sum()),
     )
 
 
 def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock):
     """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`; the final state."""
     lines = read_metrics(metrics_path, start)
+    writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), [json.loads(x) for x in lines])
     compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
     key, hyper = train_lib.compile_key(plan.step_cfg), train_lib.hyperparameters(plan.step_cfg)
     epoch = start
@@ -202,14 +207,19 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
             state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper))
         chunk_s = clock.last
         with clock.phase("metrics"):
-            lines += metric_lines(metrics, epoch, plan.step_cfg)
+            new = metric_lines(metrics, epoch, plan.step_cfg)
+            lines += new
             ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
+            for writer in writers:
+                writer.write([json.loads(x) for x in new])
         epoch += n
         if epoch % cfg.run.checkpoint_every == 0 or epoch == plan.epochs:
             with clock.phase("checkpoint"):
-                ckpts.save(epoch, state._asdict(), {"epoch": epoch, "fingerprint": plan.fingerprint,
-                                                    "config": plan.recorded_config} | clock.trained())
+                meta = {"epoch": epoch, "fingerprint": plan.fingerprint, "config": plan.recorded_config}
+                ckpts.save(epoch, state._asdict(), meta | clock.trained(), params=state.params)
         log_chunk(epoch, plan, metrics, state, n, chunk_s)
+    for writer in writers:
+        writer.close()
     return state
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
 import jax
@@ -10,7 +11,8 @@ import pytest
 # Implicit rank promotion hides shape bugs (an (N,) array silently broadcast against (N, 1)).
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-CONF_DIR = os.path.abspath(os.path.join(os.path.dirname(__file__), os.pardir, "conf"))
+# The installed configs, found without importing `experiments` (which would set XLA's host devices).
+CONF_DIR = os.path.join(importlib.util.find_spec("experiments").submodule_search_locations[0], "conf")
 
 
 @pytest.fixture

@@ -7,9 +7,8 @@ import pytest
 from tcblran_jax import config as config_lib
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 
-from tests.helpers import REPO
 
-CONF_DIR = os.path.join(REPO, "conf")
+from tests.conftest import CONF_DIR
 
 CELLS = [(s, n, m) for s in SYSTEMS for n in NOISES for m in MODELS]
 EXPERIMENTS = {  # conf/experiment/NAME.yaml -> (field, value) it sets

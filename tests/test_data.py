@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from tcblran_jax import files as files_lib
+from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import windows as windows_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax.data import DataError, Scaler, add_noise, lift_matrix, noise_variance, simulated_dataset
@@ -420,7 +420,7 @@ def test_file_dataset_uses_the_file(tmp_path, key):
     a = _good_arrays()
     path = tmp_path / "traj.npz"
     np.savez(path, **a)
-    ds = files_lib.file_dataset(str(path), key=key, n_train=20, snr_db=None)
+    ds = episodes_lib.file_dataset(str(path), key=key, n_train=20, snr_db=None)
     np.testing.assert_array_equal(ds.y_train, a["y"][:20])
     np.testing.assert_array_equal(ds.u_train, a["u"][:19])
     np.testing.assert_array_equal(ds.eval_y, a["test_y"])
@@ -429,7 +429,7 @@ def test_file_dataset_uses_the_file(tmp_path, key):
     assert ds.dt == 0.1
     assert ds.scaler.low == a["y"][:20].min()
     with pytest.raises(DataError):
-        files_lib.file_dataset(str(path), key=key, n_train=51, snr_db=None)
+        episodes_lib.file_dataset(str(path), key=key, n_train=51, snr_db=None)
 
 
 # ------------------------------------------------- several training trajectories

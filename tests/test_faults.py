@@ -34,7 +34,7 @@ def _latest_params(run_dir):
 def reference_run(tmp_path_factory):
     """An uninterrupted run every fault test compares against."""
     out = tmp_path_factory.mktemp("ref")
-    args = [*SMALL, "train.epochs=120", f"run.out_dir={out}"]
+    args = [*SMALL, "train.epochs=120", f"hydra.run.dir={out}"]
     proc = cli(RUN, *args)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return out, args[:-1]
@@ -72,7 +72,7 @@ def test_kill_at_a_random_point_then_resume_is_bit_identical(reference_run, tmp_
     out = tmp_path / "killed"
     seed = int(time.time() * 1000) % 100000
     delay = random.Random(seed).uniform(0.0, 1.5)
-    proc = popen(RUN, *args, f"run.out_dir={out}")
+    proc = popen(RUN, *args, f"hydra.run.dir={out}")
     deadline = time.time() + 240
     while not (out / "checkpoints").is_dir() or not os.listdir(out / "checkpoints"):
         assert proc.poll() is None, "the run ended before its first checkpoint"
@@ -81,7 +81,7 @@ def test_kill_at_a_random_point_then_resume_is_bit_identical(reference_run, tmp_
     time.sleep(delay)
     proc.kill()
     proc.wait()
-    resumed = cli(RUN, *args, f"run.out_dir={out}", "run.resume=true")
+    resumed = cli(RUN, *args, f"hydra.run.dir={out}", "run.resume=true")
     assert resumed.returncode == 0, f"kill delay {delay:.3f}s (seed {seed}): {resumed.stderr[-2000:]}"
     _assert_same_run(ref, out)
 
@@ -99,7 +99,7 @@ def test_truncated_and_corrupted_latest_checkpoint_falls_back(reference_run, tmp
             with open(path, "r+b") as fh:  # truncate every data file of the newest checkpoint
                 fh.truncate(max(os.path.getsize(path) // 3, 0))
     os.makedirs(out / "checkpoints" / "garbage.orbax-checkpoint-tmp-1")  # a half-written save
-    resumed = cli(RUN, *args, f"run.out_dir={out}", "run.resume=true")
+    resumed = cli(RUN, *args, f"hydra.run.dir={out}", "run.resume=true")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "unreadable" in resumed.stderr + resumed.stdout
     with open(ref / "results.json") as a, open(out / "results.json") as b:
@@ -115,14 +115,14 @@ def test_no_readable_checkpoint_is_a_clear_error(reference_run, tmp_path):
             for f in files:
                 with open(os.path.join(root, f), "wb") as fh:
                     fh.write(b"\0garbage")
-    proc = cli(RUN, *args, f"run.out_dir={out}", "run.resume=true")
+    proc = cli(RUN, *args, f"hydra.run.dir={out}", "run.resume=true")
     assert proc.returncode == 2
     assert "no readable checkpoint" in proc.stderr
 
 
 def test_existing_checkpoints_without_resume_are_refused(reference_run):
     ref, args = reference_run
-    proc = cli(RUN, *args, f"run.out_dir={ref}")
+    proc = cli(RUN, *args, f"hydra.run.dir={ref}")
     assert proc.returncode == 2 and "run.resume=true" in proc.stderr
 
 
@@ -139,7 +139,7 @@ def test_existing_checkpoints_without_resume_are_refused(reference_run):
 )
 def test_bad_config_is_one_line_and_exit_2_before_compute(override, needle, tmp_path):
     out = tmp_path / "run"
-    proc = cli(RUN, *override, f"run.out_dir={out}", timeout=120)
+    proc = cli(RUN, *override, f"hydra.run.dir={out}", timeout=120)
     assert proc.returncode != 0
     assert needle in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -161,7 +161,7 @@ def test_bad_data_file_from_the_cli(arrays, needle, tmp_path):
     path = tmp_path / "bad.npz"
     np.savez(path, **arrays)
     out = tmp_path / "run"
-    proc = cli(RUN, "system=from_file", f"data.path={path}", f"run.out_dir={out}", timeout=120)
+    proc = cli(RUN, "system=from_file", f"data.path={path}", f"hydra.run.dir={out}", timeout=120)
     assert proc.returncode == 2
     assert needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (out / "results.json").exists()
@@ -202,7 +202,7 @@ def test_rerunning_a_finished_run_keeps_its_training_time(reference_run, tmp_pat
     shutil.copytree(ref, out)
     before = json.loads((out / "timing.json").read_text())
     os.remove(out / "timing.json")  # the seconds must come from the checkpoint itself
-    proc = cli(RUN, *args, f"run.out_dir={out}", "run.resume=true")
+    proc = cli(RUN, *args, f"hydra.run.dir={out}", "run.resume=true")
     assert proc.returncode == 0, proc.stderr[-2000:]
     after = json.loads((out / "timing.json").read_text())
     assert before["train_s"] > 0 and after["resumed_at_epoch"] == 120

@@ -42,7 +42,8 @@ def test_reproduce_writes_every_output(grid):
 
 
 def test_reproduce_reuses_finished_runs(grid):
-    before = {p: os.path.getmtime(grid / "runs" / p / "metrics.jsonl") for p in os.listdir(grid / "runs")}
+    before = {p: os.path.getmtime(grid / "runs" / p / "metrics.jsonl") for p in os.listdir(grid / "runs")
+              if (grid / "runs" / p).is_dir()}
     proc = cli("experiments.reproduce", "--out", str(grid), "--systems", "pendulum", "--noises", "clean",
                "--models", "tcblran", *SMALL, "train.epochs=10", timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -88,7 +89,7 @@ def test_from_file_trains_and_evaluates_on_the_files_test_arrays(tmp_path):
     np.savez(path, y=x, u=u, dt=0.1, test_y0=ics, test_u=tu, test_y=tx)
     out = tmp_path / "run"
     proc = cli("experiments.run", "system=from_file", f"data.path={path}", *SMALL, "train.epochs=20",
-               "train.batch_size=32", "model.k_m=8", f"run.out_dir={out}")
+               "train.batch_size=32", "model.k_m=8", f"hydra.run.dir={out}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
     assert results["data"]["obs_dim"] == 2 and results["data"]["n_train"] == 200

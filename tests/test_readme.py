@@ -24,7 +24,8 @@ def test_readme_has_python_examples():
 
 
 @pytest.mark.parametrize("index", range(len(python_blocks(README.read_text(encoding="utf-8")))))
-def test_readme_python_block_runs(index):
+def test_readme_python_block_runs(index, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the examples write run folders relative to the working directory
     source = python_blocks(README.read_text(encoding="utf-8"))[index]
     code = compile(source, f"README.md python block {index}", "exec")
     exec(code, {"__name__": f"readme_block_{index}"})  # a fresh namespace; any exception fails

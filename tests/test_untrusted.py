@@ -23,6 +23,7 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import folder as folder_lib
 from tcblran_jax import inference
+from tcblran_jax import loading as loading_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax import trainer as trainer_lib
 from tcblran_jax.cli import refuse_bad_input
@@ -271,7 +272,7 @@ def test_13_bad_targets_params_folders_and_results_are_config_errors(tmp_path, f
     torn = _copy_run(finished[0], tmp_path / "torn")
     (torn / "results.json").write_text('{"config": {')
     with pytest.raises(ConfigError, match="not a readable results file"):
-        run_lib.read_results(str(torn))
+        loading_lib.read_results(str(torn))
     with pytest.raises(ConfigError, match="unreadable; pass run.overwrite=true"):
         run_lib.train_and_evaluate(tiny(), str(torn))
 

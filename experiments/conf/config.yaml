@@ -1,0 +1,25 @@
+# Compose a run: python -m experiments.run system=vdp noise=20db model=blran
+# The `table` group holds the paper's Table I column for each (system, noise, model).
+defaults:
+  - schema
+  - system: pendulum
+  - noise: clean
+  - model: tcblran
+  - train: default
+  - optional table: ${system}_${noise}_${model}
+  - _self_
+
+# One folder per run, named by what it holds (noise_label: clean, 20db, 10db, ...): the run's
+# files, Hydra's .hydra/ and the job log together. Set it with hydra.run.dir=DIR.
+hydra:
+  run:
+    dir: outputs/${system.name}_${noise_label:${noise.snr_db}}_${model.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${system.name}_${noise_label:${noise.snr_db}}_${model.name}
+  job:
+    chdir: false
+  job_logging:
+    loggers:
+      jax._src.xla_bridge:  # "Unable to initialize backend 'tpu'" on every start
+        level: WARNING

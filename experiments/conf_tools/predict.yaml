@@ -1,0 +1,15 @@
+# python -m experiments.predict run_dir=DIR input=IN.npz output=OUT.npz
+# Writes nothing but OUT.npz: no Hydra output folder, logs to the terminal.
+defaults:
+  - predict_schema
+  - override hydra/job_logging: stdout
+  - _self_
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job_logging:
+    loggers:
+      jax._src.xla_bridge:
+        level: WARNING

@@ -1,0 +1,72 @@
+"""A finished run's model for another program:
+
+    python -m experiments.export run_dir=DIR format=npz        # DIR/model.npz, read by NumPy alone
+    python -m experiments.export run_dir=DIR format=jax num_steps=100   # DIR/model.jax (jax.export)
+
+`format=npz` holds the weights, `A`, `B`, the scaler and a JSON spec; `format=jax` a serialized
+predict function, raw `y0 (N, n)` and `u (N, num_steps, m)` (float32) to `(S, N, num_steps+1, n)`,
+that a process with only `jax` installed calls (shapes in the `.json` beside it).
+"""
+
+import experiments  # noqa: F401  (host devices, before JAX starts)
+
+import dataclasses
+import enum
+import logging
+import os
+from typing import Optional
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, OmegaConf
+
+from tcblran_jax import export, folder, loading
+from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
+
+
+class Format(enum.StrEnum):
+    npz = "npz"
+    jax = "jax"
+
+
+@dataclasses.dataclass
+class ExportConfig:
+    run_dir: str = MISSING  # a finished run's folder
+    format: Format = Format.npz
+    output: Optional[str] = None  # default: run_dir/model.npz or run_dir/model.jax
+    num_steps: int = 250  # format=jax: the prediction horizon K the function is traced for
+    batch: Optional[int] = None  # format=jax: a fixed N (default: any N)
+    debug: bool = False
+
+
+ConfigStore.instance().store(name="export_schema", node=ExportConfig)
+
+
+def write(cfg) -> str:
+    """Export the run of `cfg.run_dir` as `cfg.format`; the path written."""
+    if OmegaConf.is_missing(cfg, "run_dir"):
+        raise ConfigError("missing argument run_dir=...")
+    if cfg.num_steps < 1:
+        raise ConfigError(f"num_steps={cfg.num_steps} must be >= 1")
+    output = cfg.output or os.path.join(cfg.run_dir, f"model.{cfg.format}")
+    if os.path.isdir(output):
+        raise ConfigError(f"output={output!r} is a folder; name a file")
+    if folder.in_use(os.path.dirname(os.path.abspath(output))):
+        raise ConfigError(f"output={output!r} lies in a run folder that a run is using")
+    model = loading.load_run(cfg.run_dir)
+    if cfg.format == Format.npz:
+        export.export_npz(model, output)
+    else:
+        export.export_jax(model, output, num_steps=cfg.num_steps, batch=cfg.batch)
+    return output
+
+
+@hydra.main(config_path="conf_tools", config_name="export", version_base="1.3")
+@refuse_bad_input
+def main(cfg) -> None:
+    logging.getLogger("tcblran_jax").info("wrote %s", write(cfg))
+
+
+if __name__ == "__main__":
+    main()

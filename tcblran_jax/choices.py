@@ -1,0 +1,41 @@
+"""The config's closed choices as Enums: OmegaConf refuses any other value at composition, naming
+the allowed ones. (The latent step's, `model.Discretization`, lives with the model.)"""
+
+from __future__ import annotations
+
+import enum
+
+
+class EvalICs(enum.StrEnum):
+    """Where the evaluation initial conditions come from: the dataset's tail (the paper) or the fit window's."""
+
+    dataset_tail = "dataset_tail"
+    window_tail = "window_tail"
+
+
+class Split(enum.StrEnum):
+    test = "test"
+    validation = "validation"
+
+
+class Ensemble(enum.StrEnum):
+    """The headline prediction: each seed, or the seeds' mean or element-wise median."""
+
+    none = "none"
+    mean = "mean"
+    median = "median"
+
+
+class Batching(enum.StrEnum):
+    """Seeds on one device: batched by `vmap`, or one after another by `lax.map`."""
+
+    vmap = "vmap"
+    map = "map"
+
+
+class Logger(enum.StrEnum):
+    """Where the per-epoch metrics go: `metrics.jsonl` always, and optionally these."""
+
+    jsonl = "jsonl"
+    csv = "csv"
+    tensorboard = "tensorboard"

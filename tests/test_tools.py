@@ -1,0 +1,46 @@
+"""The tool entry points are Hydra apps: help works, arguments are typed, bad input is one line."""
+
+import numpy as np
+import pytest
+
+from tcblran_jax import config as config_lib
+from tcblran_jax import export, loading
+from tcblran_jax import run as run_lib
+
+from tests.helpers import cli
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tool_run")
+    cfg = config_lib.to_config({"train": {"seeds": 2, "epochs": 5}, "model": {"hidden": 16}, "peers": ["dmdc"],
+                                "run": {"log_every": 5}})
+    run_lib.train_and_evaluate(cfg, str(out))
+    return out
+
+
+@pytest.mark.parametrize("module", ["experiments.predict", "experiments.export"])
+def test_help_works(module):
+    proc = cli(module, "--help", timeout=120)
+    assert proc.returncode == 0 and "run_dir" in proc.stdout
+
+
+def test_export_npz_from_the_command_line_is_the_loaded_model(run_dir, tmp_path):
+    proc = cli("experiments.export", f"run_dir={run_dir}", "format=npz", f"output={tmp_path / 'm.npz'}", timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    exported, loaded = export.load_model(str(tmp_path / "m.npz")), loading.load_run(str(run_dir))
+    y0, u = np.random.default_rng(0).normal(size=(3, 64)), np.random.default_rng(1).uniform(-0.1, 0.1, (3, 4, 1))
+    np.testing.assert_array_equal(np.asarray(exported.predict(y0, u)), np.asarray(loaded.predict(y0, u)))
+
+
+@pytest.mark.parametrize("args, needle", [(["format=npz"], "missing argument run_dir"),
+                                          (["run_dir=/no/such/run"], "holds no results.json"),
+                                          (["num_steps=0", "run_dir=x"], "num_steps=0 must be >= 1")])
+def test_bad_export_arguments_are_one_line(args, needle):
+    proc = cli("experiments.export", *args, timeout=120)
+    assert proc.returncode == 2 and needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_predict_names_missing_arguments():
+    proc = cli("experiments.predict", "run_dir=x", timeout=120)
+    assert proc.returncode == 2 and "missing argument(s) ['input=...', 'output=...']" in proc.stderr

@@ -149,6 +149,8 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
     folder_lib.claim(out_dir, fp, results=RESULTS, produced=PRODUCED, overwrite=cfg.run.overwrite)
     with clock.phase("data"):
         dataset = build_dataset(cfg)
+    if dataset.eval_y is not None:  # an undefined metric is refused before any training
+        eval_lib.check_targets(dataset.eval_y, dataset.state_basis)
     step_cfg = step_config(cfg, dataset)
     trainer_lib.check_resumable(cfg, out_dir, fp)
     ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
@@ -157,7 +159,6 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
     record = data_record(dataset) | ({} if digest is None else {"sha256": digest})
     results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": record, "diverged": diverged}
     if dataset.eval_y is not None:
-        eval_lib.check_targets(dataset.eval_y, dataset.state_basis)
         with clock.phase("eval"):
             results["evaluation"] = evaluation(cfg, dataset, step_cfg.spec, state)
         with clock.phase("peers"):

@@ -238,7 +238,7 @@ def test_11_a_test_set_with_a_zero_state_fails_the_run(tmp_path):
                train={"batch_size": 8})
     with pytest.raises(DataError, match="trajectory 1 at step 3 is zero"):
         run_lib.train_and_evaluate(cfg, str(tmp_path / "run"))
-    assert not (tmp_path / "run" / "results.json").exists()
+    assert not (tmp_path / "run" / "results.json").exists() and not (tmp_path / "run" / "checkpoints").exists()
 
 
 # 12. predict says when seeds diverged or outputs are not finite, and never overwrites its input

@@ -131,9 +131,9 @@ def test_existing_checkpoints_without_resume_are_refused(reference_run):
     [
         (["system=nope"], "system"),
         (["model.k_m=40"], "model.k_m"),
-        (["train.decay_epochs=[100,30]"], "train.decay_epochs"),
-        (["noise.snr_db=loud"], "snr_db"),
-        (["system=from_file"], "data.path"),
+        pytest.param(["train.decay_epochs=[100,30]"], "train.decay_epochs", marks=pytest.mark.slow),
+        pytest.param(["noise.snr_db=loud"], "snr_db", marks=pytest.mark.slow),
+        pytest.param(["system=from_file"], "data.path", marks=pytest.mark.slow),
         (["train.no_such_key=1"], "no_such_key"),
     ],
 )
@@ -151,8 +151,9 @@ def test_bad_config_is_one_line_and_exit_2_before_compute(override, needle, tmp_
     [
         ({"y": np.zeros((50, 3, 1)), "u": np.zeros((49, 1)), "dt": 0.1}, "y: expected rank 2"),
         ({"y": np.zeros((50, 3)), "u": np.zeros((40, 1)), "dt": 0.1}, "u: length 40"),
-        ({"y": np.full((50, 3), np.nan), "u": np.zeros((49, 1)), "dt": 0.1}, "y: contains"),
-        ({"y": np.zeros((5, 3)), "u": np.zeros((4, 1)), "dt": 0.1}, "y: 5 samples"),
+        pytest.param({"y": np.full((50, 3), np.nan), "u": np.zeros((49, 1)), "dt": 0.1}, "y: contains",
+                     marks=pytest.mark.slow),
+        pytest.param({"y": np.zeros((5, 3)), "u": np.zeros((4, 1)), "dt": 0.1}, "y: 5 samples", marks=pytest.mark.slow),
         ({"y": np.random.default_rng(0).normal(size=(20, 3)), "u": np.zeros((19, 1)), "dt": 0.1},
          "train.batch_size=32 exceeds the 20 training samples of the data"),
     ],

@@ -318,6 +318,7 @@ def _seed0_error(tmp_path, seeds: int, batching: str) -> float:
     return run_lib.train_and_evaluate(cfg, str(out))["evaluation"]["per_seed"][0]["mean"]
 
 
+@pytest.mark.slow  # four runs: ~25 s
 def test_16_a_seeds_result_and_the_seed_count(tmp_path):
     mapped = [_seed0_error(tmp_path, s, "map") for s in (2, 4)]
     assert mapped[0] == mapped[1]

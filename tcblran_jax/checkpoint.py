@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -110,13 +111,19 @@ class Checkpoints:
         return os.path.join(str(self._manager.directory), str(epoch))
 
     def verify(self, epoch: int) -> None:
-        """Raise `ValueError` unless the files of checkpoint `epoch` match their recorded digest."""
+        """Raise `ValueError` if the files of checkpoint `epoch` do not match their recorded digest.
+
+        A checkpoint without a digest was killed after orbax had finished it (complete, by orbax's
+        rename) and before its digest was written: it is used, unverified, with a warning.
+        """
         step = self._step_dir(epoch)
         try:
             with open(os.path.join(step, DIGEST)) as f:
                 recorded = f.read().strip()
-        except OSError:
-            raise ValueError("it has no digest (its save did not finish)") from None
+        except FileNotFoundError:
+            logging.getLogger("tcblran_jax").warning("checkpoint %d has no digest (its save was interrupted "
+                                                     "after orbax finished it): restoring it unverified", epoch)
+            return
         if folder_digest(step) != recorded:
             raise ValueError("its files do not match their digest (corrupted)")
 

@@ -187,6 +187,17 @@ def test_07_a_corrupted_checkpoint_is_set_aside(finished, tmp_path):
     ckpts.close()
 
 
+def test_07_a_checkpoint_killed_before_its_digest_is_used(finished, tmp_path, caplog):
+    out = _copy_run(finished[0], tmp_path / "run")
+    ckpts = ckpt_lib.Checkpoints(str(out / "checkpoints"))
+    latest = ckpts.latest_epoch()
+    (out / "checkpoints" / str(latest) / ckpt_lib.DIGEST).unlink()  # killed between orbax's rename and the digest
+    like = trainer_lib.fresh_state(tiny(), run_lib.step_config(tiny(), run_lib.build_dataset(tiny())))
+    _, meta = trainer_lib.restore_latest_readable(ckpts, like, str(out))
+    ckpts.close()
+    assert meta["epoch"] == latest and "restoring it unverified" in caplog.text
+
+
 # 8. a refused resume leaves the folder's config.yaml alone
 def test_08_a_refused_resume_does_not_rewrite_config_yaml(finished, tmp_path):
     out = _copy_run(finished[0], tmp_path / "run")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -12,25 +11,27 @@ from tcblran_jax import model as model_lib
 from tcblran_jax.data import DataError, Dataset, Scaler
 
 
-@functools.partial(jax.jit, static_argnames=("spec", "reencode_every"))
-def _rollout_seeds(spec, params, y0, u, reencode_every=None):
-    one = functools.partial(model_lib.rollout, spec, reencode_every=reencode_every)
-    per_ic = jax.vmap(one, in_axes=(None, 0, 0))
-    return jax.vmap(per_ic, in_axes=(0, None, None))(params, y0, u)
+_rollout_seeds = jax.jit(model_lib.rollout_seeds, static_argnames=("spec", "reencode_every"))
 
 
 def predict(spec: model_lib.ModelSpec, params, scaler: Scaler, y0: np.ndarray, u: np.ndarray,
             *, reencode_every: int | None = None) -> np.ndarray:
     """Raw `y0 (N, n)` under `u (N, K, m)` -> raw predictions `(S, N, K+1, n)` for stacked params."""
     y0_scaled = jnp.asarray(scaler.scale(np.asarray(y0, np.float64)), jnp.float32)
-    y_scaled = _rollout_seeds(spec, params, y0_scaled, jnp.asarray(u, jnp.float32), reencode_every)
+    y_scaled = _rollout_seeds(spec, params, y0_scaled, jnp.asarray(u, jnp.float32), reencode_every=reencode_every)
     return scaler.unscale(np.asarray(y_scaled, np.float64))
+
+
+def kept_seeds(diverged_S) -> tuple[int, ...]:
+    """The seeds an ensemble is taken over: those that did not diverge (all of them if every one did)."""
+    diverged = np.asarray(diverged_S, bool).ravel()
+    kept = tuple(int(s) for s in np.flatnonzero(~diverged))
+    return kept or tuple(range(diverged.size))
 
 
 def ensemble(y_hat_S: np.ndarray, diverged_S, how: str) -> np.ndarray:
     """One prediction from the seeds that did not diverge: their `mean` or element-wise `median`."""
-    kept = ~np.asarray(diverged_S, bool)
-    members = y_hat_S[kept] if kept.any() else y_hat_S
+    members = y_hat_S[list(kept_seeds(diverged_S))]
     if how == "mean":
         return members.mean(axis=0)
     if how == "median":

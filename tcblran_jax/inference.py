@@ -61,10 +61,9 @@ def check_output(output: str, sources: tuple[str, ...]) -> None:
 
 def ensemble_members(y: np.ndarray, diverged: set[int]) -> tuple[list[int], list[str]]:
     """The seeds the mean and median are taken over (those that did not diverge), and warnings."""
-    kept = [s for s in range(y.shape[0]) if s not in diverged]
+    kept = list(eval_lib.kept_seeds([s in diverged for s in range(y.shape[0])]))
     warnings = []
-    if not kept:
-        kept = list(range(y.shape[0]))
+    if len(diverged) == y.shape[0]:
         warnings.append(f"every seed diverged in training: y_mean and y_median average all {len(kept)} of them")
     elif diverged:
         warnings.append(f"seeds {sorted(diverged)} diverged in training and are left out of y_mean and y_median")

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError, Scaler
@@ -81,8 +82,7 @@ class LearnedModel:
     @property
     def kept(self) -> tuple[int, ...]:
         """The seeds an ensemble is taken over: those that did not diverge (all if every one did)."""
-        kept = tuple(s for s, d in enumerate(self.diverged) if not d)
-        return kept or tuple(range(self.num_seeds))
+        return eval_lib.kept_seeds(self.diverged)
 
     def seed(self, s: int) -> "LearnedModel":
         """The one-seed model of seed `s` (its arrays keep a seed axis of length 1)."""
@@ -144,13 +144,6 @@ def unscale(model: LearnedModel, y_scaled):
     return (y_scaled + 1.0) * _lift(span, y_scaled.ndim) / 2.0 + _lift(low, y_scaled.ndim)
 
 
-def rollout_seeds(spec, params, y0, u, reencode_every=None):
-    """Scaled `y0 (N, n)`, `u (N, K, m)` -> scaled `(S, N, K+1, n)` for stacked params."""
-    one = functools.partial(model_lib.rollout, spec, reencode_every=reencode_every)
-    per_ic = jax.vmap(one, in_axes=(None, 0, 0))
-    return jax.vmap(per_ic, in_axes=(0, None, None))(params, y0, u)
-
-
 def ensemble_of(y, kept: tuple[int, ...], how: str):
     """The mean or element-wise median of `y (S, ...)` over the seeds `kept`."""
     members = y[np.asarray(kept)]
@@ -160,7 +153,8 @@ def ensemble_of(y, kept: tuple[int, ...], how: str):
 @functools.partial(jax.jit, static_argnames=("how",))
 def _predict(model: LearnedModel, y0, u, how: str | None):
     y0_scaled = scale(model, y0).astype(jnp.float32)
-    y = rollout_seeds(model.spec, model.params, y0_scaled, jnp.asarray(u, jnp.float32), model.reencode_every)
+    y = model_lib.rollout_seeds(model.spec, model.params, y0_scaled, jnp.asarray(u, jnp.float32),
+                                reencode_every=model.reencode_every)
     y = unscale(model, y)
     return y if how is None else ensemble_of(y, model.kept, how)
 

@@ -7,6 +7,7 @@ and is only ever called through `apply`, so the training core jits and vmaps pla
 from __future__ import annotations
 
 import dataclasses
+import functools
 import enum
 import math
 from typing import Any
@@ -167,3 +168,12 @@ def rollout(spec: ModelSpec, params: Params, y0: jax.Array, u: jax.Array, *,
     if reencode_every is not None:
         return decode(spec, params, reencoded_rollout(spec, params, z0, u, reencode_every))
     return decode(spec, params, latent_rollout(spec, params, z0, u))
+
+
+def rollout_seeds(spec: ModelSpec, params: Params, y0: jax.Array, u: jax.Array, *,
+                  reencode_every: int | None = None) -> jax.Array:
+    """`rollout` of stacked params (leading seed axis S) from every scaled `y0 (N, n)` under its
+    `u (N, K, m)`: `(S, N, K+1, n)`."""
+    one = functools.partial(rollout, spec, reencode_every=reencode_every)
+    per_ic = jax.vmap(one, in_axes=(None, 0, 0))
+    return jax.vmap(per_ic, in_axes=(0, None, None))(params, y0, u)

@@ -129,6 +129,13 @@ def noise_label(snr_db: float | None) -> str:
     return "clean" if snr_db is None else f"{snr_db:g}db"
 
 
+def same_named(cls, source, **given):
+    """`cls(**given)` with every other field of the dataclass `cls` read from the same-named
+    attribute of `source` (a config section): the schema maps onto the core's classes by name."""
+    names = [f.name for f in dataclasses.fields(cls) if f.name not in given]
+    return cls(**{name: getattr(source, name) for name in names}, **given)
+
+
 def register() -> None:
     """Register the schema (so `experiments/conf/config.yaml` composes onto it) and `noise_label`."""
     from hydra.core.config_store import ConfigStore

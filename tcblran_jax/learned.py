@@ -25,7 +25,6 @@ from tcblran_jax.data import DataError, Scaler
 
 ENSEMBLES = ("mean", "median")
 FORMAT = "tcblran-learned-model"
-SPEC_FROM_DATA = ("obs_dim", "input_dim", "dt")
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["params", "low", "span"],

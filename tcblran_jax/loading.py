@@ -3,7 +3,6 @@ its latest checkpoint (no optimiser state, and no training code imported)."""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import os
@@ -16,7 +15,7 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError, Scaler
-from tcblran_jax.learned import SPEC_FROM_DATA, LearnedModel
+from tcblran_jax.learned import LearnedModel
 
 RESULTS = "results.json"
 
@@ -74,11 +73,9 @@ def read_results(run_dir: str) -> dict:
     return results
 
 
-def run_spec(cfg: config_lib.Config, data: dict) -> model_lib.ModelSpec:
+def run_spec(cfg: config_lib.Config, *, obs_dim: int, input_dim: int, dt: float) -> model_lib.ModelSpec:
     """The model spec of a run: `cfg.model`'s fields with the data's dimensions and dt."""
-    names = [f.name for f in dataclasses.fields(model_lib.ModelSpec) if f.name not in SPEC_FROM_DATA]
-    return model_lib.ModelSpec(obs_dim=int(data["obs_dim"]), input_dim=int(data["input_dim"]), dt=data["dt"],
-                               **{name: getattr(cfg.model, name) for name in names})
+    return config_lib.same_named(model_lib.ModelSpec, cfg.model, obs_dim=obs_dim, input_dim=input_dim, dt=dt)
 
 
 def restore_params(run_dir: str, spec: model_lib.ModelSpec, num_seeds: int):
@@ -106,7 +103,7 @@ def from_run(run_dir: str, results: dict) -> LearnedModel:
     cfg = config_lib.to_config(results["config"])  # builds no system: imports nothing it names
     try:
         data, seeds = results["data"], cfg.train.seeds
-        spec = run_spec(cfg, data)
+        spec = run_spec(cfg, obs_dim=int(data["obs_dim"]), input_dim=int(data["input_dim"]), dt=data["dt"])
         scaler = Scaler(np.asarray(data["scaler"]["low"]), np.asarray(data["scaler"]["span"]))
         gone = {int(d["seed"]) for d in results["diverged"]}
     except (KeyError, TypeError, ValueError):

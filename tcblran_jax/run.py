@@ -6,7 +6,6 @@ times go to `timing.json`.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -67,21 +66,14 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
     )
 
 
-def _same_named(cls, source, **given):
-    """`cls(**given)` with every other field read from the same-named attribute of `source`."""
-    names = [f.name for f in dataclasses.fields(cls) if f.name not in given]
-    return cls(**{name: getattr(source, name) for name in names}, **given)
-
-
 def model_spec(cfg: config_lib.Config, dataset: data_lib.Dataset) -> model_lib.ModelSpec:
-    return _same_named(model_lib.ModelSpec, cfg.model, obs_dim=dataset.obs_dim, input_dim=dataset.input_dim,
-                       dt=dataset.dt)
+    return loading_lib.run_spec(cfg, obs_dim=dataset.obs_dim, input_dim=dataset.input_dim, dt=dataset.dt)
 
 
 def loss_weights(cfg: config_lib.Config, dataset: data_lib.Dataset) -> losses_lib.LossWeights:
     """The loss of `cfg.model`; the stability penalty checks inputs up to the data's largest |u|."""
     u_bound = max(float(np.max(np.abs(u))) for _, u in dataset.train_trajectories)
-    return _same_named(losses_lib.LossWeights, cfg.model, u_bound=u_bound)
+    return config_lib.same_named(losses_lib.LossWeights, cfg.model, u_bound=u_bound)
 
 
 def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.StepConfig:
@@ -90,7 +82,7 @@ def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.
     where = "the data" if len(set(lengths)) == 1 else "the shortest training episode"
     config_lib.check_window(cfg, n_train, f"the {n_train} training samples of {where}")
     blocks = sum(windows_lib.num_blocks(y.shape[0], cfg.train.batch_size) for y, _ in dataset.train_trajectories)
-    return _same_named(train_lib.StepConfig, cfg.train, spec=model_spec(cfg, dataset),
+    return config_lib.same_named(train_lib.StepConfig, cfg.train, spec=model_spec(cfg, dataset),
                        weights=loss_weights(cfg, dataset), num_blocks=blocks, tc_start_epoch=cfg.model.tc_start_epoch,
                        decay_epochs=tuple(cfg.train.decay_epochs))
 

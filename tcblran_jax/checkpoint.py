@@ -77,6 +77,11 @@ def folder_digest(folder: str) -> str:
     return h.hexdigest()
 
 
+def _abstract(like: Any) -> Any:
+    """Zeros in the shapes and dtypes of `like`: what orbax restores into."""
+    return jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), like)
+
+
 def _cast_like(like: Any, tree: Any) -> Any:
     return jax.tree.map(lambda ref, x: np.asarray(x, dtype=np.asarray(ref).dtype), like, tree)
 
@@ -140,18 +145,16 @@ class Checkpoints:
     def restore(self, epoch: int, like: Any) -> tuple[Any, dict]:
         """Restore the verified state saved at `epoch` into the structure (and dtypes) of `like`."""
         self.verify(epoch)
-        abstract = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), like)
         out = self._manager.restore(
             epoch,
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(like)), meta=ocp.args.JsonRestore()),
         )
         return _cast_like(like, out["state"]), dict(out["meta"])
 
     def restore_params(self, epoch: int, like: Any) -> Any:
         """Restore only the verified `params` item saved at `epoch`, in the structure of `like`."""
         self.verify(epoch)
-        abstract = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), like)
-        out = self._manager.restore(epoch, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
+        out = self._manager.restore(epoch, args=ocp.args.Composite(params=ocp.args.StandardRestore(_abstract(like))))
         return _cast_like(like, out["params"])
 
     def set_aside(self, epoch: int) -> str:

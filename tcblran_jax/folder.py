@@ -37,7 +37,7 @@ def prepare(out_dir: str) -> None:
 @contextlib.contextmanager
 def owned(out_dir: str):
     """Hold `out_dir`'s lock for the duration; a folder in use by another process is a `ConfigError`."""
-    lock = filelock.FileLock(os.path.join(out_dir, LOCK), timeout=0, thread_local=False)
+    lock = _lock(out_dir)
     try:
         lock.acquire()
     except filelock.Timeout:
@@ -53,13 +53,18 @@ def in_use(folder: str) -> bool:
     """Whether another process holds `folder`'s run lock now."""
     if not os.path.exists(os.path.join(folder, LOCK)):
         return False
-    lock = filelock.FileLock(os.path.join(folder, LOCK), timeout=0, thread_local=False)
+    lock = _lock(folder)
     try:
         lock.acquire()
     except filelock.Timeout:
         return True
     lock.release()
     return False
+
+
+def _lock(folder: str) -> filelock.FileLock:
+    """`folder`'s run lock, not yet acquired; acquiring it fails at once when it is held."""
+    return filelock.FileLock(os.path.join(folder, LOCK), timeout=0, thread_local=False)
 
 
 def _holder(out_dir: str) -> str:

@@ -149,31 +149,32 @@ def resume(cfg: config_lib.Config, plan: Plan, ckpts: ckpt_lib.Checkpoints, stat
     return jax.tree.map(jnp.asarray, host_state), int(meta["epoch"]), meta
 
 
-def read_metrics(path: str, before_epoch: int) -> list[str]:
-    """Lines of an existing metrics file for epochs before `before_epoch` (a torn last line is dropped)."""
+def read_metrics(path: str, before_epoch: int) -> list[dict]:
+    """The rows of an existing metrics file for epochs before `before_epoch` (a torn last line is dropped)."""
     if not os.path.exists(path):
         return []
-    lines = []
+    rows = []
     with open(path) as f:
         for line in f:
             try:
-                if json.loads(line)["epoch"] < before_epoch:
-                    lines.append(line.rstrip("\n"))
+                row = json.loads(line)
+                if row["epoch"] < before_epoch:
+                    rows.append(row)
             except (json.JSONDecodeError, KeyError):
                 continue
-    return lines
+    return rows
 
 
-def metric_lines(metrics: dict, first_epoch: int, step_cfg: train_lib.StepConfig) -> list[str]:
-    """One JSON line per epoch of a chunk's `(S, E)` metrics, with the epoch's learning rate."""
+def metric_rows(metrics: dict, first_epoch: int, step_cfg: train_lib.StepConfig) -> list[dict]:
+    """One row per epoch of a chunk's `(S, E)` metrics, with the epoch's learning rate."""
     host = {k: np.asarray(v) for k, v in metrics.items()}
-    lines = []
+    rows = []
     for e in range(next(iter(host.values())).shape[1]):
         epoch = first_epoch + e
         row = {"epoch": epoch, "lr": step_cfg.learning_rate(epoch)}
         row.update({k: [None if not math.isfinite(x) else float(x) for x in v[:, e]] for k, v in host.items()})
-        lines.append(json.dumps(row))
-    return lines
+        rows.append(row)
+    return rows
 
 
 def log_chunk(epoch: int, plan: Plan, metrics: dict, state, chunk_epochs: int, seconds: float) -> None:
@@ -192,8 +193,9 @@ def log_chunk(epoch: int, plan: Plan, metrics: dict, state, chunk_epochs: int, s
 
 def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock):
     """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`; the final state."""
-    lines = read_metrics(metrics_path, start)
-    writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), [json.loads(x) for x in lines])
+    rows = read_metrics(metrics_path, start)
+    lines = [json.dumps(row) for row in rows]  # each row serialized once: the file is rewritten per chunk
+    writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), rows)
     compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
     key, hyper = train_lib.compile_key(plan.step_cfg), train_lib.hyperparameters(plan.step_cfg)
     epoch = start
@@ -207,11 +209,11 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
             state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper))
         chunk_s = clock.last
         with clock.phase("metrics"):
-            new = metric_lines(metrics, epoch, plan.step_cfg)
-            lines += new
+            new = metric_rows(metrics, epoch, plan.step_cfg)
+            lines += [json.dumps(row) for row in new]
             ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
             for writer in writers:
-                writer.write([json.loads(x) for x in new])
+                writer.write(new)
         epoch += n
         if epoch % cfg.run.checkpoint_every == 0 or epoch == plan.epochs:
             with clock.phase("checkpoint"):

@@ -50,10 +50,7 @@ def write(cfg) -> str:
     if cfg.num_steps < 1:
         raise ConfigError(f"num_steps={cfg.num_steps} must be >= 1")
     output = cfg.output or os.path.join(cfg.run_dir, f"model.{cfg.format}")
-    if os.path.isdir(output):
-        raise ConfigError(f"output={output!r} is a folder; name a file")
-    if folder.in_use(os.path.dirname(os.path.abspath(output))):
-        raise ConfigError(f"output={output!r} lies in a run folder that a run is using")
+    folder.check_output(output, (os.path.join(cfg.run_dir, loading.RESULTS),))
     model = loading.load_run(cfg.run_dir)
     if cfg.format == Format.npz:
         export.export_npz(model, output)

@@ -193,7 +193,7 @@ def noisy_episodes(key: jax.Array, ys, snr_db: float | None) -> tuple[list[np.nd
     `fold_in(key, i)`. Returns the noisy episodes and the variance (0 when clean)."""
     if snr_db is None:
         return [np.array(y, dtype=np.float64) for y in ys], 0.0
-    variance = noise_variance(ys[0] if len(ys) == 1 else np.concatenate(ys), snr_db)
+    variance = noise_variance(np.concatenate(ys), snr_db)
     keys = [key, *(jax.random.fold_in(key, i) for i in range(1, len(ys)))]
     return [y + gaussian_noise(k, y.shape, variance) for k, y in zip(keys, ys)], variance
 

@@ -62,6 +62,19 @@ def in_use(folder: str) -> bool:
     return False
 
 
+def check_output(output: str, sources: tuple[str, ...]) -> None:
+    """Refuse an output file that is a folder, would overwrite one of `sources`, or lies in a run
+    folder in use (predict's and export's outputs)."""
+    if os.path.isdir(output):
+        raise ConfigError(f"output={output!r} is a folder; name a file")
+    real = os.path.realpath(output)
+    for source in sources:
+        if os.path.exists(source) and real == os.path.realpath(source):
+            raise ConfigError(f"output={output!r} is also an input; name another file")
+    if in_use(os.path.dirname(os.path.abspath(output))):
+        raise ConfigError(f"output={output!r} lies in a run folder that a run is using")
+
+
 def _lock(folder: str) -> filelock.FileLock:
     """`folder`'s run lock, not yet acquired; acquiring it fails at once when it is held."""
     return filelock.FileLock(os.path.join(folder, LOCK), timeout=0, thread_local=False)

@@ -13,7 +13,6 @@ from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import folder as folder_lib
 from tcblran_jax import loading
-from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError
 from tcblran_jax.files import numeric, read_npz, validate_rollout_inputs
 
@@ -47,18 +46,6 @@ def load_inputs(path: str, obs_dim: int, input_dim: int, *, dt: float | None = N
     return y0, u
 
 
-def check_output(output: str, sources: tuple[str, ...]) -> None:
-    """Refuse an output that would overwrite an input, is a folder, or lies in a run folder in use."""
-    if os.path.isdir(output):
-        raise ConfigError(f"output={output!r} is a folder; name a file (OUT.npz)")
-    real = os.path.realpath(output)
-    for source in sources:
-        if os.path.exists(source) and real == os.path.realpath(source):
-            raise ConfigError(f"output={output!r} is also an input; name another file")
-    if folder_lib.in_use(os.path.dirname(os.path.abspath(output))):
-        raise ConfigError(f"output={output!r} lies in a run folder that a run is using")
-
-
 def ensemble_members(y: np.ndarray, diverged: set[int]) -> tuple[list[int], list[str]]:
     """The seeds the mean and median are taken over (those that did not diverge), and warnings."""
     kept = list(eval_lib.kept_seeds([s in diverged for s in range(y.shape[0])]))
@@ -74,7 +61,7 @@ def ensemble_members(y: np.ndarray, diverged: set[int]) -> tuple[list[int], list
 
 
 def run(args: dict) -> dict:
-    check_output(args["output"], (args["input"], os.path.join(args["run_dir"], loading.RESULTS)))
+    folder_lib.check_output(args["output"], (args["input"], os.path.join(args["run_dir"], loading.RESULTS)))
     model = loading.load_run(args["run_dir"])
     y0, u = load_inputs(args["input"], model.obs_dim, model.input_dim, dt=model.dt)
     y = eval_lib.predict(model.spec, model.params, model.scaler, y0, u, reencode_every=model.reencode_every)

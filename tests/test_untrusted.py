@@ -114,7 +114,7 @@ def test_02_a_folder_in_use_is_refused_and_a_killed_holder_leaves_no_stale_lock(
         assert folder_lib.in_use(str(tmp_path))
         assert not (tmp_path / "results.json").exists() and not (tmp_path / "config.yaml").exists()
         with pytest.raises(ConfigError, match="lies in a run folder that a run is using"):
-            inference.check_output(str(tmp_path / "predictions.npz"), ())
+            folder_lib.check_output(str(tmp_path / "predictions.npz"), ())
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()

@@ -106,6 +106,7 @@ def test_truncated_and_corrupted_latest_checkpoint_falls_back(reference_run, tmp
         assert json.load(a) == json.load(b)
 
 
+@pytest.mark.slow  # a subprocess run: CI time
 def test_no_readable_checkpoint_is_a_clear_error(reference_run, tmp_path):
     ref, args = reference_run
     out = tmp_path / "all_damaged"
@@ -197,6 +198,7 @@ def test_random_arrays_are_accepted_valid_or_refused_by_name(y, u, dt):
     assert np.isfinite(out["dt"]) and out["dt"] > 0
 
 
+@pytest.mark.slow  # a subprocess run: CI time
 def test_rerunning_a_finished_run_keeps_its_training_time(reference_run, tmp_path):
     ref, args = reference_run
     out = tmp_path / "rerun"

@@ -68,7 +68,7 @@ def trajectory_errors(y_hat: np.ndarray, y: np.ndarray, state_basis: np.ndarray)
     return vs_time.mean(axis=-1), vs_time
 
 
-def _stats(values: np.ndarray) -> dict:
+def stats(values: np.ndarray) -> dict:
     """Mean, median, spread of finite values, with the count of non-finite ones."""
     values = np.asarray(values, np.float64).ravel()
     finite = values[np.isfinite(values)]
@@ -83,7 +83,7 @@ def _stats(values: np.ndarray) -> dict:
     }
 
 
-def _json_list(a: np.ndarray) -> list:
+def json_list(a: np.ndarray) -> list:
     return [None if not np.isfinite(v) else float(v) for v in np.asarray(a, np.float64).ravel()]
 
 
@@ -93,8 +93,8 @@ def summarize(errors_SxN: np.ndarray, vs_time_SxNxK: np.ndarray, diverged_S: np.
     diverged_S = np.asarray(diverged_S, bool)
     kept = ~diverged_S
     per_seed = [
-        {"seed": s, "diverged": bool(diverged_S[s]), "per_ic": _json_list(errors_SxN[s]), **{
-            k: v for k, v in _stats(errors_SxN[s]).items() if k in ("mean", "median", "nonfinite")}}
+        {"seed": s, "diverged": bool(diverged_S[s]), "per_ic": json_list(errors_SxN[s]), **{
+            k: v for k, v in stats(errors_SxN[s]).items() if k in ("mean", "median", "nonfinite")}}
         for s in range(errors_SxN.shape[0])
     ]
     curves = vs_time_SxNxK[kept].reshape(-1, vs_time_SxNxK.shape[-1])
@@ -105,11 +105,11 @@ def summarize(errors_SxN: np.ndarray, vs_time_SxNxK: np.ndarray, diverged_S: np.
     else:
         band = np.full((3, vs_time_SxNxK.shape[-1]), np.nan)
     return {
-        "summary": _stats(errors_SxN[kept]),
-        "seed_means": _stats(np.array([s["mean"] if s["mean"] is not None else np.inf for s, k in zip(per_seed, kept) if k])),
+        "summary": stats(errors_SxN[kept]),
+        "seed_means": stats(np.array([s["mean"] if s["mean"] is not None else np.inf for s, k in zip(per_seed, kept) if k])),
         "num_diverged_seeds": int(diverged_S.sum()),
         "per_seed": per_seed,
-        "error_vs_time": {"q05": _json_list(band[0]), "median": _json_list(band[1]), "q95": _json_list(band[2])},
+        "error_vs_time": {"q05": json_list(band[0]), "median": json_list(band[1]), "q95": json_list(band[2])},
     }
 
 
@@ -124,7 +124,7 @@ def evaluate(spec: model_lib.ModelSpec, params, dataset: Dataset, diverged_S, *,
     out = summarize(errors, vs_time, diverged_S)
     with np.errstate(all="ignore"):
         out["ensemble"] = {
-            how: {"summary": _stats(e), "per_ic": _json_list(e)}
+            how: {"summary": stats(e), "per_ic": json_list(e)}
             for how in ("mean", "median")
             for e in [trajectory_errors(ensemble(y_hat, diverged_S, how), dataset.eval_y, dataset.state_basis)[0]]
         }
@@ -144,6 +144,6 @@ def evaluate_peers(dataset: Dataset, names) -> dict:
             y_hat = peers.predict(fitted, dataset.eval_y[:, 0], dataset.eval_u)
             errors, vs_time = trajectory_errors(y_hat, dataset.eval_y, dataset.state_basis)
         hyper = {k: getattr(fitted, k) for k in ("rank", "degree", "ridge") if hasattr(fitted, k)}
-        out[name] = {"summary": _stats(errors), "per_ic": _json_list(errors), "hyper": hyper,
-                     "error_vs_time_median": _json_list(np.median(vs_time, axis=0))}
+        out[name] = {"summary": stats(errors), "per_ic": json_list(errors), "hyper": hyper,
+                     "error_vs_time_median": json_list(np.median(vs_time, axis=0))}
     return out

@@ -116,19 +116,22 @@ def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, 
     return jnp.repeat(levels, hold, axis=0)[:num_steps]
 
 
+def interval_step(system: ControlAffineSystem, x: Array, u_k: Array, t0, dt: float, *, rtol: float, atol: float) -> Array:
+    """The state after `dt` from `x` under the input `u_k` held constant (one adaptive Dopri8 solve, jittable)."""
+    term = diffrax.ODETerm(lambda t, x, u_k: system.vector_field(x, u_k))
+    sol = diffrax.diffeqsolve(
+        term, diffrax.Dopri8(), t0, t0 + dt, dt / 4, x, args=u_k,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol), saveat=diffrax.SaveAt(t1=True),
+        max_steps=4096,
+    )
+    return sol.ys[-1]
+
+
 @functools.partial(jax.jit, static_argnames=("system", "rtol", "atol"))
 def _simulate(system, x0, u, dt, rtol, atol):
-    term = diffrax.ODETerm(lambda t, x, u_k: system.vector_field(x, u_k))
-    solver = diffrax.Dopri8()
-    controller = diffrax.PIDController(rtol=rtol, atol=atol)
-
     def interval(x, tu):
         t0, u_k = tu
-        sol = diffrax.diffeqsolve(
-            term, solver, t0, t0 + dt, dt / 4, x, args=u_k,
-            stepsize_controller=controller, saveat=diffrax.SaveAt(t1=True), max_steps=4096,
-        )
-        x1 = sol.ys[-1]
+        x1 = interval_step(system, x, u_k, t0, dt, rtol=rtol, atol=atol)
         return x1, x1
 
     ts = dt * jnp.arange(u.shape[0], dtype=x0.dtype)

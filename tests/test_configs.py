@@ -18,6 +18,7 @@ EXPERIMENTS = {  # conf/experiment/NAME.yaml -> (field, value) it sets
     "tc50": ("model.tc_start_epoch", 50),
     "traj2": ("data.train_trajectories", 2),
     "traj4": ("data.train_trajectories", 4),
+    "control_data": ("system.u_max", 1.0),  # and system.n_train=256
 }
 PLUS_OPTIONS = ("name", "gamma_stab", "stab_radius", "ensemble")  # what tcblran_plus adds to tcblran
 
@@ -79,5 +80,7 @@ def test_the_debug_config_is_small_and_takes_further_overrides(compose):
 def test_the_beyond_steps_name_existing_experiments():
     from experiments import beyond
 
+    from tcblran_studies.control_grid import REGIMES
+
     named = {a.split("=", 1)[1] for step in beyond.commands() for a in step if a.startswith("+experiment=")}
-    assert named == _group("experiment")
+    assert named | (set(REGIMES) - {"paper"}) == _group("experiment")  # the control grid's data regime

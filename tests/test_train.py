@@ -95,6 +95,7 @@ def test_chunk_is_compiled_once_for_a_shape(state3, monkeypatch):
     assert len(traces) == count + 1
 
 
+@pytest.mark.slow  # four compiles and runs (about 30 s on 2 cores)
 def test_settings_differing_in_traced_values_share_one_executable(state3):
     """lr, decay factor, weight decay, clip norm, tc start and the loss weights are arguments, not
     constants: changing them reuses the executable and gives what a fresh config of those values

@@ -1,0 +1,47 @@
+"""Benchmark the MPC on a finished run: `python -m experiments.benchmark_control run_dir=RUN [json=PATH]`.
+
+One compiled solve (median, p95 ms), closed-loop throughput and quality, per solver, task and
+controller (see `tcblran_bench.control`).
+"""
+
+import experiments  # noqa: F401  (host devices, before JAX starts)
+
+import dataclasses
+from typing import Optional
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, OmegaConf
+
+from tcblran_bench import control as bench
+from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
+
+
+@dataclasses.dataclass
+class BenchmarkControlConfig:
+    run_dir: str = MISSING  # a finished run's folder
+    json: Optional[str] = None  # where to write the results (default: print only)
+    steps: int = 60  # control steps of each closed loop
+    solves: int = 200  # timed single solves per controller
+    seeds: int = 3  # model seeds controlled one by one
+    debug: bool = False
+
+
+ConfigStore.instance().store(name="benchmark_control_schema", node=BenchmarkControlConfig)
+
+
+@hydra.main(config_path="conf_tools", config_name="benchmark_control", version_base="1.3")
+@refuse_bad_input
+def main(cfg) -> None:
+    if OmegaConf.is_missing(cfg, "run_dir"):
+        raise ConfigError("missing argument run_dir=...")
+    results = bench.measure(cfg.run_dir, steps=cfg.steps, solves=cfg.solves, seeds=cfg.seeds)
+    if cfg.json:
+        ckpt_lib.write_json_atomic(cfg.json, results)
+    print(bench.table(results))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""Benchmark of the MPC: one compiled solve (median, p95) and closed-loop throughput per solver and
+controller, with the closed-loop quality that decides between the solvers.
+
+`python -m experiments.benchmark_control run_dir=RUN [json=PATH]` (any finished run; the numbers
+in docs/control.md come from the default pendulum run, `python -m experiments.run`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import numpy as np
+
+from tcblran_bench.instruments import machine_info
+from tcblran_jax import control as control_lib
+from tcblran_jax.control import MPC, Solver
+from tcblran_studies import control as study_lib
+
+def _named(problem: study_lib.Problem, model_name: str) -> dict:
+    """The study's controllers under benchmark names: the run's model as `model`, and its seed
+    median ensemble (`model_median`) whatever the run's own ensemble setting."""
+    out = {k: v for k, v in problem.controllers.items() if k in ("oracle", "edmdc", "bilinear_edmd")}
+    out["model"] = problem.controllers[model_name]
+    out["model_median"] = control_lib.learned_predictor(problem.model, problem.plant.state_basis, "median")
+    return out
+
+
+def measure(run_dir: str, *, steps: int = 60, solves: int = 200, seeds: int = 3) -> dict:
+    """For each solver and controller: solve ms (one model, one state), closed-loop wall and
+    solves per second over the test initial states x `seeds` members x `steps`, and the loops' scores."""
+    rows = []
+    for solver in Solver:
+        for task in control_lib.Task:
+            setting = study_lib.Setting(control_lib.Task(task), MPC(solver=solver), steps=steps, seeds=seeds)
+            problem = study_lib.problem(run_dir, setting)
+            model_name = next(k for k, v in problem.controllers.items() if v.members is not None)
+            free = control_lib.free_response(problem.plant, problem.x0, steps)
+            free_error, _ = control_lib.task_errors(task, free, problem.reference)
+            for name, predictor in _named(problem, model_name).items():
+                rows.append(_row(setting, problem, name, predictor, free_error, solves) | {"solver": str(solver),
+                                                                                           "task": str(task)})
+    return {"machine": machine_info(), "backend": jax.default_backend(), "devices": len(jax.local_devices()),
+            "run_dir": run_dir, "steps": steps, "rows": rows}
+
+
+def _row(setting, problem, name, predictor, free_error, solves: int) -> dict:
+    control_lib.closed_loop(setting.mpc, predictor, problem.plant, problem.x0, problem.reference)  # compile
+    start = time.perf_counter()
+    loop = control_lib.closed_loop(setting.mpc, predictor, problem.plant, problem.x0, problem.reference)
+    wall = time.perf_counter() - start
+    error, _ = control_lib.task_errors(setting.task, loop.x, problem.reference)
+    replay = dataclasses.replace(setting, steps=None)
+    count = loop.u[..., 0].size
+    return {"controller": name, "loops": int(count // loop.u.shape[-2]), "loop_wall_s": wall,
+            "solves_per_s": count / wall, "relative_to_none_median": float(np.median(error / free_error)),
+            "solve_ms": study_lib.timed_solves(replay, predictor, problem, loop, solves)}
+
+
+def table(results: dict) -> str:
+    from tcblran_studies.tables import markdown_table
+
+    header = ["solver", "task", "controller", "loops", "solve ms median", "solve ms p95", "solves/s in the loop",
+              "error vs none (median)"]
+    rows = [[r["solver"], r["task"], r["controller"], r["loops"], r["solve_ms"]["median"], r["solve_ms"]["p95"],
+             r["solves_per_s"], r["relative_to_none_median"]] for r in results["rows"]]
+    return markdown_table(header, rows)

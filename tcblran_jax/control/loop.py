@@ -1,0 +1,118 @@
+"""Closed loops on the true plant: measure, plan, apply the first input for dt, repeat.
+
+The plant is the diffrax simulator of the true system under piecewise-constant input, seen only
+through its lifted measurement `y = x @ state_basis.T` (plus Gaussian noise of `noise_std`). The
+whole loop is one jitted program, vmapped over initial conditions and the predictor's members,
+and runs in float64 (the learned models compute in float32 inside it, as trained).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tcblran_jax import systems as systems_lib
+from tcblran_jax.config import ConfigError
+from tcblran_jax.control.mpc import MPC, plan
+from tcblran_jax.control.predictors import Predictor
+from tcblran_jax.data import DataError
+
+
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """The true system, its measurement `y = x @ state_basis.T` and the control interval `dt`."""
+
+    system: systems_lib.ControlAffineSystem
+    state_basis: np.ndarray  # (n, d), orthonormal columns
+    dt: float
+    noise_std: float = 0.0  # of the measurement, per channel
+    rtol: float = 1e-9
+    atol: float = 1e-11
+
+
+class ClosedLoop(NamedTuple):
+    """States `x (..., N, K+1, d)`, applied inputs `u (..., N, K, m)` and the solver's inner
+    iterations per control step `(..., N, K)`; `...` is the predictor's members, if any."""
+
+    x: np.ndarray
+    u: np.ndarray
+    iterations: np.ndarray
+
+
+def closed_loop(mpc: MPC, predictor: Predictor, plant: Plant, x0, reference, *, seed: int = 0) -> ClosedLoop:
+    """Run MPC from each initial state `x0 (N, d)` along `reference (N, K+1, d)` for K steps."""
+    x0, reference = check_loop(mpc, predictor, plant, x0, reference)
+    keys = jax.random.split(jax.random.key(seed), x0.shape[0])
+    with jax.enable_x64(True):
+        out = _run(mpc, plant.system, float(plant.dt), plant.rtol, plant.atol, predictor,
+                   jnp.asarray(plant.state_basis, jnp.float64), jnp.float64(plant.noise_std), jnp.asarray(x0),
+                   jnp.asarray(reference), keys)
+        return ClosedLoop(*(np.asarray(a) for a in out))
+
+
+
+def free_response(plant: Plant, x0, num_steps: int) -> np.ndarray:
+    """The plant without control (u = 0): states `(N, K+1, d)`."""
+    x0 = np.asarray(x0, np.float64)
+    u = np.zeros((x0.shape[0], num_steps, plant.system.input_dim))
+    return systems_lib.simulate(plant.system, x0, u, plant.dt, rtol=plant.rtol, atol=plant.atol)
+
+
+@functools.partial(jax.jit, static_argnames=("mpc", "system", "dt", "rtol", "atol"))
+def _run(mpc, system, dt, rtol, atol, predictor, basis, noise_std, x0, reference, keys):
+    def one(pred, x0, ref, key):
+        return _one_loop(mpc, system, dt, rtol, atol, pred, basis, noise_std, x0, ref, key)
+
+    per_ic = jax.vmap(one, in_axes=(None, 0, 0, 0))
+    if predictor.members is None:
+        return per_ic(predictor, x0, reference, keys)
+    return jax.vmap(lambda p: per_ic(dataclasses.replace(predictor, params=p, members=None), x0, reference, keys))(
+        predictor.params)
+
+
+def _one_loop(mpc, system, dt, rtol, atol, predictor, basis, noise_std, x0, ref, key):
+    H, m, num_steps = mpc.horizon, predictor.input_dim, ref.shape[0] - 1
+    padded = jnp.concatenate([ref, jnp.repeat(ref[-1:], H, axis=0)])  # past the end: not scored
+
+    def control_step(carry, k):
+        x, u_prev, warm = carry
+        noise = noise_std * jax.random.normal(jax.random.fold_in(key, k), (basis.shape[0],), jnp.float64)
+        y = x @ basis.T + noise
+        target = jax.lax.dynamic_slice_in_dim(padded, k + 1, H)
+        scored = (k + 1 + jnp.arange(H) <= num_steps).astype(jnp.float64)  # the horizon shrinks at the end
+        u_plan, iterations = plan(mpc, predictor, y, target, u_prev, warm, scored)
+        x_next = systems_lib.interval_step(system, x, u_plan[0], dt * k, dt, rtol=rtol, atol=atol)
+        warm_next = jnp.concatenate([u_plan[1:], u_plan[-1:]])  # the shifted plan
+        return (x_next, u_plan[0], warm_next), (x_next, u_plan[0], iterations)
+
+    start = (x0, jnp.zeros((m,), jnp.float64), jnp.zeros((H, m), jnp.float64))
+    _, (xs, us, iterations) = jax.lax.scan(control_step, start, jnp.arange(num_steps))
+    return jnp.concatenate([x0[None], xs]), us, iterations
+
+
+def check_loop(mpc: MPC, predictor: Predictor, plant: Plant, x0, reference):
+    """Refuse a loop whose pieces do not fit (a one-line error naming the piece)."""
+    x0, reference = np.asarray(x0, np.float64), np.asarray(reference, np.float64)
+    d, m = plant.system.state_dim, plant.system.input_dim
+    if predictor.input_dim != m:
+        raise ConfigError(f"the model has {predictor.input_dim} inputs, the plant {plant.system.name!r} has {m}")
+    if np.shape(plant.state_basis)[1:] != (d,):
+        raise ConfigError(f"state_basis: shape {np.shape(plant.state_basis)}, expected (n, {d})")
+    if x0.ndim != 2 or x0.shape[1] != d:
+        raise DataError(f"x0: shape {x0.shape}, expected (N, {d})")
+    if reference.ndim != 3 or reference.shape[0] != x0.shape[0] or reference.shape[2] != d:
+        raise DataError(f"reference: shape {reference.shape}, expected (N={x0.shape[0]}, K+1, d={d})")
+    if reference.shape[1] < 2:
+        raise DataError(f"reference: {reference.shape[1]} states, expected K+1 >= 2 (one control step at least)")
+    for name, a in (("x0", x0), ("reference", reference)):
+        if not np.all(np.isfinite(a)):
+            raise DataError(f"{name} is not finite")
+    if not (np.isfinite(plant.noise_std) and plant.noise_std >= 0):
+        raise ConfigError(f"noise_std={plant.noise_std!r} must be finite and >= 0")
+    del mpc
+    return x0, reference

@@ -1,0 +1,110 @@
+"""One receding-horizon MPC solve: the input plan over the horizon that minimises tracking error in
+the original state coordinates plus input effort and input-rate terms, inside the box |u_i| <= u_max.
+
+Two solvers (docs/control.md compares them):
+- `sqp` (default): Gauss-Newton on the predictor, each step a box-constrained QP solved by qpax's
+  interior point; the bound holds exactly (the step is clipped to the box) and a step that does
+  not lower the cost is refused. For a predictor linear in the inputs one step is the exact QP.
+- `lm`: optimistix Levenberg-Marquardt on `u = u_max tanh(v)`; inside the box by construction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+import qpax
+
+from tcblran_jax.config import ConfigError
+
+
+class Solver(enum.StrEnum):
+    sqp = "sqp"
+    lm = "lm"
+
+
+@dataclasses.dataclass(frozen=True)
+class MPC:
+    """The controller's settings (hashable: a jit static). Weights multiply squared terms."""
+
+    horizon: int = 20
+    u_max: float = 0.15
+    tracking_weight: float = 1.0
+    effort_weight: float = 1e-4
+    rate_weight: float = 1e-4
+    iterations: int = 3  # Gauss-Newton (sqp) or Levenberg-Marquardt (lm) steps per control interval
+    solver: Solver = Solver.sqp
+    qp_iterations: int = 30  # interior-point iterations per QP (sqp)
+
+    def __post_init__(self):
+        def need(ok: bool, what: str):
+            if not ok:
+                raise ConfigError(what)
+
+        need(isinstance(self.horizon, int) and self.horizon >= 1, f"control.horizon={self.horizon!r} must be an int >= 1")
+        need(math.isfinite(self.u_max) and self.u_max > 0, f"control.u_max={self.u_max!r} must be finite and > 0")
+        for name in ("tracking_weight", "effort_weight", "rate_weight"):
+            value = getattr(self, name)
+            need(math.isfinite(value) and value >= 0, f"control.{name}={value!r} must be finite and >= 0")
+        need(isinstance(self.iterations, int) and self.iterations >= 1, f"control.iterations={self.iterations!r} must be an int >= 1")
+        need(self.solver in tuple(Solver), f"control.solver={self.solver!r}; allowed: {[s.value for s in Solver]}")
+        object.__setattr__(self, "solver", Solver(self.solver))
+
+
+def residuals(mpc: MPC, predictor, y, target, scored, u_prev, u):
+    """The stacked residuals whose half squared norm is the cost of the plan `u (H, m)`; `scored (H,)`
+    is 1 for the steps whose state is tracked, 0 past the end of the task (a shrinking horizon)."""
+    x = predictor.states(y, u)[1:]
+    du = u - jnp.concatenate([u_prev[None], u[:-1]])
+    return jnp.concatenate([math.sqrt(mpc.tracking_weight) * (scored[:, None] * (x - target)).ravel(),
+                            math.sqrt(mpc.effort_weight) * u.ravel(), math.sqrt(mpc.rate_weight) * du.ravel()])
+
+
+def plan(mpc: MPC, predictor, y, target, u_prev, u_warm, scored=None):
+    """The plan `(H, m)` from measurement `y (n,)` towards `target (H, d)` (the states at steps
+    1..H), after the last applied input `u_prev (m,)`, warm-started at `u_warm (H, m)`, scoring
+    the steps where `scored (H,)` is 1 (default all); with the solver's inner iteration count."""
+    shape = u_warm.shape
+    scored = jnp.ones(shape[:1], target.dtype) if scored is None else scored
+    cost_of = lambda flat: residuals(mpc, predictor, y, target, scored, u_prev, flat.reshape(shape))  # noqa: E731
+    start = jnp.clip(u_warm, -mpc.u_max, mpc.u_max).ravel()
+    u, iterations = (_sqp if mpc.solver == Solver.sqp else _lm)(mpc, cost_of, start)
+    return jnp.clip(u, -mpc.u_max, mpc.u_max).reshape(shape), iterations
+
+
+def _sqp(mpc: MPC, residual, u0):
+    n = u0.size
+    box = jnp.concatenate([jnp.eye(n), -jnp.eye(n)])
+    no_equality = (jnp.zeros((0, n)), jnp.zeros((0,)))
+
+    def step(carry, _):
+        u, count = carry
+        jac, r = jax.jacfwd(lambda v: (residual(v),) * 2, has_aux=True)(u)
+        jac, r = jac.astype(u.dtype), r.astype(u.dtype)
+        gauss_newton = jac.T @ jac
+        # qpax's tolerances are absolute: scale the QP to a unit mean curvature (the minimiser is the
+        # same), with a relative damping that keeps it strictly convex
+        scale = 1.0 / (jnp.trace(gauss_newton) / n + 1e-30)
+        h = jnp.concatenate([mpc.u_max - u, mpc.u_max + u])
+        with jax.numpy_rank_promotion("allow"):  # qpax relies on NumPy's implicit rank promotion
+            d, *_, iters = qpax.solve_qp(scale * gauss_newton + 1e-9 * jnp.eye(n), scale * (jac.T @ r), *no_equality,
+                                         box, h, max_iter=mpc.qp_iterations, solver_tol=1e-7)
+        candidate = jnp.clip(u + d, -mpc.u_max, mpc.u_max)
+        better = jnp.sum(jnp.square(residual(candidate))) <= jnp.sum(jnp.square(r))
+        return (jnp.where(better, candidate, u), count + iters), None
+
+    (u, count), _ = jax.lax.scan(step, (u0, jnp.zeros((), jnp.int32)), None, length=mpc.iterations)
+    return u, count
+
+
+def _lm(mpc: MPC, residual, u0):
+    edge = 1.0 - 1e-6
+    v0 = jnp.arctanh(jnp.clip(u0 / mpc.u_max, -edge, edge))
+    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-9)
+    sol = optx.least_squares(lambda v, _: residual(mpc.u_max * jnp.tanh(v)), solver, v0,
+                             max_steps=mpc.iterations, throw=False)
+    return mpc.u_max * jnp.tanh(sol.value), jnp.asarray(sol.stats["num_steps"], jnp.int32)

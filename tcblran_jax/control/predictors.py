@@ -1,0 +1,192 @@
+"""Predictors for MPC: pure functions from one measurement and a candidate input sequence to the
+predicted states in the original coordinates (the metric's rotation back, `x = y @ state_basis`).
+
+A `Predictor` is a pytree: its arrays are data, its function and static settings are metadata,
+so one jitted closed loop serves every predictor of a kind. `members` stacks several predictors
+(a run's model seeds) along the arrays' first axis; the closed loop runs each one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tcblran_jax import model as model_lib
+from tcblran_jax import peers
+from tcblran_jax.config import ConfigError
+from tcblran_jax.learned import LearnedModel, ensemble_choice
+from tcblran_jax.peers.models import _dictionary_plan
+from tcblran_jax.systems import ControlAffineSystem
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["params"],
+                   meta_fields=["forward", "static", "input_dim", "members"])
+@dataclasses.dataclass(frozen=True)
+class Predictor:
+    """`forward(static, params, y (n,), u (H, m)) -> x (H+1, d)`, index 0 the measured state's estimate."""
+
+    forward: Callable
+    static: Any  # hashable settings of `forward`
+    params: Any
+    input_dim: int
+    members: int | None = None  # params stacked over this many members, each its own predictor
+
+    def states(self, y, u):
+        return self.forward(self.static, self.params, y, u)
+
+    def member(self, i: int) -> "Predictor":
+        """Member `i` of a stacked predictor."""
+        return dataclasses.replace(self, params=jax.tree.map(lambda a: a[i], self.params), members=None)
+
+
+# ---------------------------------------------------------------- learned models
+
+
+def _learned_states(static, p, y, u):
+    spec, head_spec, reencode_every = static
+    y_scaled = (2.0 * (y - p["low"]) / p["span"] - 1.0).astype(jnp.float32)
+    u = u.astype(jnp.float32)
+    if reencode_every is not None:  # re-encoding needs the whole observation
+        y_hat = model_lib.rollout(spec, p["net"], y_scaled, u, reencode_every=reencode_every)
+        return ((y_hat + 1.0) * _row(p["span"]) / 2.0 + _row(p["low"])) @ p["basis"]
+    z = model_lib.latent_rollout(spec, p["net"], model_lib.encode(spec, p["net"], y_scaled), u)
+    return model_lib.decode(head_spec, {"decoder": p["head"]}, z) + p["offset"][None]
+
+
+def _row(a):
+    """A scaler's `low` or `span` (scalar or `(n,)`) against `(K, n)` (no implicit rank promotion)."""
+    return a if jnp.ndim(a) == 0 else a[None]
+
+
+def _ensemble_states(static, p, y, u):
+    *one_static, kept, how = static
+    xs = jax.vmap(lambda q: _learned_states(tuple(one_static), q, y, u))(p)[np.asarray(kept)]
+    return jnp.mean(xs, axis=0) if how == "mean" else jnp.median(xs, axis=0)
+
+
+def _state_head(spec, net, low, span, basis):
+    """The decoder with unscaling and the rotation back folded into its last layer: it outputs the
+    states `d` directly instead of the `n` observations (`(y + 1) span/2 + low` is affine in `y`)."""
+    last = f"dense{spec.depth}"
+    n = basis.shape[0]
+    fold = jnp.broadcast_to(span, (n,))[:, None] / 2.0 * basis  # (n, d)
+    layer = net["decoder"][last]
+    head = dict(net["decoder"]) | {last: {"kernel": (layer["kernel"] @ fold).astype(jnp.float32),
+                                          "bias": (layer["bias"] @ fold).astype(jnp.float32)}}
+    return head, jnp.broadcast_to(span / 2.0 + low, (n,)) @ basis
+
+
+def learned_predictor(model: LearnedModel, state_basis, ensemble: str | None = None) -> Predictor:
+    """A trained run's predictor: each seed its own member (`ensemble=None`), or one predictor that
+    is the seeds' "mean" or "median" prediction (over the seeds that did not diverge)."""
+    how = ensemble_choice(ensemble)
+    basis = jnp.asarray(state_basis)
+    _check_basis(basis, model.obs_dim)
+    S, low, span = model.num_seeds, jnp.asarray(model.low), jnp.asarray(model.span)
+    head, offset = jax.vmap(functools.partial(_state_head, model.spec), in_axes=(0, None, None, None))(
+        model.params, low, span, basis)
+    p = {"net": model.params, "head": head, "offset": offset,
+         **{k: jnp.broadcast_to(v, (S, *v.shape)) for k, v in (("low", low), ("span", span), ("basis", basis))}}
+    static = (model.spec, dataclasses.replace(model.spec, obs_dim=basis.shape[1]), model.reencode_every)
+    if how is not None:
+        return Predictor(_ensemble_states, (*static, model.kept, how), p, model.input_dim)
+    return Predictor(_learned_states, static, p, model.input_dim, members=S)
+
+
+# ---------------------------------------------------------------- the classical peers
+
+
+def _dictionary(z, plan):
+    """`peers.models.monomial_dictionary` of one `z (r,)`, in JAX."""
+    blocks, current = [jnp.ones((1,), z.dtype), z], z
+    for parents, variables in plan:
+        current = current[np.asarray(parents)] * z[np.asarray(variables)]
+        blocks.append(current)
+    return jnp.concatenate(blocks)
+
+
+def _edmd_states(static, p, y, u):
+    degree, rank, bilinear, relift = static
+    plan = tuple((tuple(a), tuple(b)) for a, b in _dictionary_plan(rank, degree))
+    z0 = (y - p["mean"]) @ p["pca"] / p["scale"]
+
+    def step(psi, u_k):
+        nxt = p["A"] @ psi + (jnp.einsum("m,mjq,q->j", u_k, p["B"], psi) if bilinear else p["B"] @ u_k)
+        z = nxt[1 : 1 + rank]
+        return (_dictionary(z, plan) if relift else nxt), z
+
+    _, zs = jax.lax.scan(step, _dictionary(z0, plan), u)
+    z_all = jnp.concatenate([z0[None], zs])
+    return (p["mean"][None] + (z_all @ p["pca"].T) * p["scale"]) @ p["basis"]
+
+
+def _dmdc_states(static, p, y, u):
+    del static
+
+    def step(z, u_k):
+        z = p["A"] @ z + p["B"] @ u_k
+        return z, z
+
+    z0 = y @ p["pca"]
+    _, zs = jax.lax.scan(step, z0, u)
+    return (jnp.concatenate([z0[None], zs]) @ p["pca"].T) @ p["basis"]
+
+
+def peer_predictor(model: peers.Model, state_basis) -> Predictor:
+    """A fitted classical peer (DMDc, EDMDc, bilinear EDMD, re-lifting or not) as a predictor."""
+    basis = jnp.asarray(state_basis)
+    _check_basis(basis, model.n_channels)
+    if isinstance(model, peers.EDMDcModel):  # bilinear EDMD is a subclass
+        p = {"mean": model.mean, "pca": model.basis, "scale": model.scale, "A": model.A, "B": model.B, "basis": basis}
+        static = (model.degree, model.rank, isinstance(model, peers.BilinearEDMDModel), model.relift)
+        return Predictor(_edmd_states, static, jax.tree.map(jnp.asarray, p), model.n_inputs)
+    if isinstance(model, peers.DMDcModel):
+        p = {"pca": model.basis, "A": model.A, "B": model.B, "basis": basis}
+        return Predictor(_dmdc_states, (), jax.tree.map(jnp.asarray, p), model.n_inputs)
+    raise ConfigError(f"{type(model).__name__} cannot be controlled: its prediction ignores the input")
+
+
+# ---------------------------------------------------------------- the true system
+
+
+def _rk4(system: ControlAffineSystem, x, u_k, dt: float, substeps: int):
+    h = dt / substeps
+
+    def sub(_, x):
+        k1 = system.vector_field(x, u_k)
+        k2 = system.vector_field(x + 0.5 * h * k1, u_k)
+        k3 = system.vector_field(x + 0.5 * h * k2, u_k)
+        k4 = system.vector_field(x + h * k3, u_k)
+        return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    return jax.lax.fori_loop(0, substeps, sub, x)
+
+
+def _oracle_states(static, p, y, u):
+    system, dt, substeps = static
+    x0 = y @ p["basis"]
+
+    def step(x, u_k):
+        x = _rk4(system, x, u_k, dt, substeps)
+        return x, x
+
+    _, xs = jax.lax.scan(step, x0, u)
+    return jnp.concatenate([x0[None], xs])
+
+
+def oracle_predictor(system: ControlAffineSystem, state_basis, dt: float, substeps: int = 10) -> Predictor:
+    """The true dynamics as a predictor (RK4, `substeps` per interval): the upper bound of MPC."""
+    basis = jnp.asarray(state_basis)
+    if basis.ndim != 2 or basis.shape[1] != system.state_dim:
+        raise ConfigError(f"state_basis: shape {tuple(basis.shape)}, expected (n, {system.state_dim}) for {system.name!r}")
+    return Predictor(_oracle_states, (system, float(dt), int(substeps)), {"basis": basis}, system.input_dim)
+
+
+def _check_basis(basis, obs_dim: int) -> None:
+    if basis.ndim != 2 or basis.shape[0] != obs_dim:
+        raise ConfigError(f"state_basis: shape {tuple(basis.shape)}, expected ({obs_dim}, d) for a model of {obs_dim} observations")

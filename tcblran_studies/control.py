@@ -1,0 +1,165 @@
+"""The control study of one trained run: every controller on one task, closed loop on the true
+plant, scored against doing nothing (the `experiments.control` command).
+
+Controllers: `oracle` (MPC on the true dynamics, the upper bound), `edmdc` and `bilinear_edmd`
+(MPC on the classical Koopman predictors fitted on the run's training data), the run's model per
+seed (named as the model) and, for a run that predicts with a seed ensemble, that ensemble
+(`<model>_<ensemble>`), and `none` (u = 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tcblran_jax import control as control_lib
+from tcblran_jax import data as data_lib
+from tcblran_jax import peers
+from tcblran_jax import run as run_lib
+from tcblran_jax import systems as systems_lib
+from tcblran_jax.config import ConfigError
+from tcblran_jax.control.mpc import MPC, plan
+from tcblran_jax.evaluate import json_list, stats
+from tcblran_jax.learned import LearnedModel
+from tcblran_jax.loading import from_run, read_results
+
+_plan = jax.jit(plan, static_argnums=0)  # one compile per controller shape, across runs
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """What one control study runs: the task, the controller, the measurement and the table's size."""
+
+    task: control_lib.Task
+    mpc: MPC
+    snr_db: float | None = None  # measurement noise; None: clean
+    num_ics: int | None = None  # the first N test initial states (None: all)
+    steps: int | None = None  # control steps (None: the test trajectories' length)
+    seeds: int | None = None  # the first S model seeds run per seed (None: all; an ensemble uses all)
+    timed_solves: int = 50
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """A run's plant, initial states and reference, and the predictors to control it with."""
+
+    plant: control_lib.Plant
+    x0: np.ndarray
+    reference: np.ndarray
+    controllers: dict  # name -> Predictor
+    info: dict
+    model: LearnedModel
+
+
+def problem(run_dir: str, setting: Setting, allowed_targets=()) -> Problem:
+    """Everything the study of `run_dir` needs, rebuilt from its recorded config and checkpoint."""
+    results = read_results(run_dir)
+    cfg = run_lib.recorded_config(results, allowed_targets)
+    if cfg.system.name == "from_file" and cfg.system._target_ is None:
+        raise ConfigError(f"run_dir={run_dir!r} trained on a data file: control needs the true system as the plant")
+    dataset = run_lib.rebuild_dataset(results, allowed_targets=allowed_targets)
+    system = systems_lib.make_system(cfg.system.name, cfg.system.params, cfg.system._target_)
+    model = from_run(run_dir, results)
+    if model.input_dim != system.input_dim:
+        raise ConfigError(f"the model of {run_dir!r} has {model.input_dim} inputs, the plant {system.name!r} "
+                          f"{system.input_dim}")
+    eval_x = dataset.eval_y @ dataset.state_basis
+    eval_x = eval_x[: setting.num_ics, : None if setting.steps is None else setting.steps + 1]
+    reference = control_lib.reference(setting.task, system, eval_x)
+    noise_std = 0.0 if setting.snr_db is None else float(np.sqrt(data_lib.noise_variance(dataset.eval_y, setting.snr_db)))
+    plant = control_lib.Plant(system, dataset.state_basis, dataset.dt, noise_std=noise_std)
+    info = {"run_dir": os.path.abspath(run_dir), "system": cfg.system.name, "noise": cfg.noise.name,
+            "model": cfg.model.name, "experiment": cfg.experiment, "train_u_max": cfg.system.u_max}
+    return Problem(plant, eval_x[:, 0], reference, controllers(dataset, system, model, cfg, setting.seeds), info, model)
+
+
+def controllers(dataset, system, model, cfg, seeds: int | None) -> dict:
+    """The predictors of the study, by name (see the module docstring)."""
+    Q = dataset.state_basis
+    fitted = {name: peers.PEERS[name](dataset.y_train, dataset.u_train, extra=dataset.extra_train)
+              for name in ("edmdc", "bilinear_edmd")}
+    out = {"oracle": control_lib.oracle_predictor(system, Q, dataset.dt),
+           **{name: control_lib.peer_predictor(m, Q) for name, m in fitted.items()}}
+    per_seed = control_lib.learned_predictor(model, Q)
+    if seeds is not None:
+        per_seed = dataclasses.replace(per_seed, params=jax.tree.map(lambda a: a[:seeds], per_seed.params),
+                                       members=min(seeds, per_seed.members))
+    out[cfg.model.name] = per_seed
+    if cfg.model.ensemble != "none":
+        out[f"{cfg.model.name}_{cfg.model.ensemble}"] = control_lib.learned_predictor(model, Q, str(cfg.model.ensemble))
+    return out
+
+
+def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
+    """Run every controller of `run_dir` on `setting` and score it: the results block, the closed
+    loops' states by controller, and the reference."""
+    t0 = time.perf_counter()
+    prob = problem(run_dir, setting, allowed_targets)
+    steps = prob.reference.shape[1] - 1
+    free = control_lib.free_response(prob.plant, prob.x0, steps)
+    free_error, free_vs_time = control_lib.task_errors(setting.task, free, prob.reference)
+    methods = {"none": score(free_error, free_vs_time, free_error, np.zeros((prob.x0.shape[0], steps, 1)),
+                             setting.mpc.u_max)}
+    trajectories = {"none": free}
+    for name, predictor in prob.controllers.items():
+        start = time.perf_counter()
+        loop = control_lib.closed_loop(setting.mpc, predictor, prob.plant, prob.x0, prob.reference)
+        wall = time.perf_counter() - start
+        error, vs_time = control_lib.task_errors(setting.task, loop.x, prob.reference)
+        methods[name] = score(error, vs_time, free_error, loop.u, setting.mpc.u_max) | {
+            "members": predictor.members, "loop_wall_s": wall,
+            "iterations_per_step": quantiles(loop.iterations),
+            "solve_ms": timed_solves(setting, predictor, prob, loop, setting.timed_solves)}
+        trajectories[name] = loop.x
+    return {"run": prob.info, "task": str(setting.task), "mpc": jsonable(dataclasses.asdict(setting.mpc)),
+            "snr_db": setting.snr_db, "num_ics": int(prob.x0.shape[0]), "steps": steps,
+            "methods": methods, "wall_s": time.perf_counter() - t0,
+            "backend": jax.default_backend()}, trajectories, prob.reference
+
+
+def score(error, vs_time, free_error, u, u_max: float) -> dict:
+    """A controller's scores: its error, the error relative to no control per initial state (1: no
+    better than doing nothing, 0: perfect), the error vs time and the input-bound violations."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.asarray(error) / free_error
+    return {"error": stats(error), "relative_to_none": stats(ratio),
+            "per_ic": [json_list(row) for row in np.asarray(error).reshape(-1, error.shape[-1])],
+            "error_vs_time_median": json_list(np.median(vs_time.reshape(-1, vs_time.shape[-1]), axis=0)),
+            "bound_violations": int(np.sum(np.abs(u) > u_max)), "max_abs_u": float(np.max(np.abs(u)))}
+
+
+def quantiles(a) -> dict:
+    a = np.asarray(a, np.float64).ravel()
+    return {"median": float(np.median(a)), "p95": float(np.quantile(a, 0.95))}
+
+
+def timed_solves(setting: Setting, predictor, prob: Problem, loop, count: int) -> dict:
+    """Median and p95 milliseconds of one compiled solve (one model, one state), replayed along
+    the first closed loop with its warm starts."""
+    if predictor.members is not None:
+        predictor = predictor.member(0)
+        loop = control_lib.ClosedLoop(*(a[0] for a in loop))
+    H = setting.mpc.horizon
+    with jax.enable_x64(True):
+        solve = functools.partial(_plan, setting.mpc, predictor)
+        ref = np.concatenate([prob.reference[0], np.repeat(prob.reference[0, -1:], H, axis=0)])
+        Q = prob.plant.state_basis
+        warm, u_prev, times = np.zeros((H, predictor.input_dim)), np.zeros(predictor.input_dim), []
+        for k in range(min(count + 1, loop.u.shape[1])):
+            args = [jnp.asarray(a) for a in (loop.x[0, k] @ Q.T, ref[k + 1 : k + 1 + H], u_prev, warm)]
+            start = time.perf_counter()
+            u_plan, _ = jax.block_until_ready(solve(*args))
+            if k:  # the first call compiles
+                times.append(1e3 * (time.perf_counter() - start))
+            warm, u_prev = np.concatenate([u_plan[1:], u_plan[-1:]]), np.asarray(loop.u[0, k])
+    return quantiles(times)
+
+
+def jsonable(d: dict) -> dict:
+    return {k: (str(v) if isinstance(v, str) else v) for k, v in d.items()}

@@ -1,0 +1,100 @@
+"""The control grid: every trained run of a reproduction folder on every task, and one table.
+
+Layout: `OUT/<regime>/runs/<run>` (trained by `experiments.reproduce`), `OUT/<regime>/control/
+<run>_<task>/` (one study each, skipped when its `control.json` exists: the grid resumes), and
+`OUT/control_summary.json` / `.md`.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+
+from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax.loading import read_results
+from tcblran_studies import control as study_lib
+from tcblran_studies import control_report
+from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
+from tcblran_studies.machine import cpu_model
+from tcblran_studies.tables import fmt, markdown_table
+
+REGIMES = ("paper", "control_data")  # `control_data` is conf/experiment/control_data.yaml
+TASKS = ("track", "regulate")
+CONTROLLERS = ("oracle", "edmdc", "bilinear_edmd", *MODELS, "tcblran_plus_median")
+
+
+def run_dirs(out: str, regime: str, systems, noises) -> list[str]:
+    """The finished runs of `regime` for the given systems and noise levels."""
+    found = []
+    for path in sorted(glob.glob(os.path.join(out, regime, "runs", "*", "results.json"))):
+        cfg = read_results(os.path.dirname(path))["config"]
+        if cfg["system"]["name"] in systems and cfg["noise"]["name"] in noises:
+            found.append(os.path.dirname(path))
+    return found
+
+
+def study_dir(out: str, regime: str, run_dir: str, task: str) -> str:
+    return os.path.join(out, regime, "control", f"{os.path.basename(run_dir)}_{task}")
+
+
+def run_studies(out: str, regime: str, task: str, run_dirs_: list[str], make_setting, log=print) -> None:
+    """Study each run on `task` (in this process: runs of one shape share compiled loops)."""
+    for run_dir in run_dirs_:
+        target = study_dir(out, regime, run_dir, task)
+        if os.path.isfile(os.path.join(target, control_report.RESULTS)):
+            continue
+        setting = make_setting(task, float(read_results(run_dir)["config"]["system"]["u_max"]))
+        results, trajectories, reference = study_lib.study(run_dir, setting)
+        results["regime"] = regime
+        control_report.write_study(target, results, trajectories, reference)
+        log(f"{regime} {os.path.basename(run_dir)} {task}: {results['wall_s']:.0f} s")
+
+
+def summary(out: str) -> dict:
+    """Every study under `out`, as rows `(regime, system, noise, task) -> controller -> scores`
+    (the anchors are the same in each run of a setting: taken from the first)."""
+    rows = {}
+    for path in sorted(glob.glob(os.path.join(out, "*", "control", "*", control_report.RESULTS))):
+        with open(path) as f:
+            r = json.load(f)
+        run = r["run"]
+        key = "/".join([r.get("regime", run["experiment"] or "paper"), run["system"], run["noise"], r["task"]])
+        row = rows.setdefault(key, {"mpc": r["mpc"], "num_ics": r["num_ics"], "steps": r["steps"], "methods": {},
+                                    "studies_wall_s": 0.0})
+        row["studies_wall_s"] += r["wall_s"]
+        for name, m in r["methods"].items():
+            row["methods"].setdefault(name, {k: m[k] for k in ("error", "relative_to_none", "bound_violations")}
+                                      | {k: m[k] for k in ("solve_ms", "members") if k in m})
+    return rows
+
+
+def _order(key: str):
+    regime, system, noise, task = key.split("/")
+    index = lambda options, v: options.index(v) if v in options else len(options)  # noqa: E731
+    return index(REGIMES, regime), index(TASKS, task), index(SYSTEMS, system), index(NOISES, noise)
+
+
+def summary_table(rows: dict) -> str:
+    """Median error relative to no control per setting and controller (1: no better than nothing)."""
+    header = ["regime", "task", "system", "noise", "no-control error", *CONTROLLERS]
+    lines = []
+    for key in sorted(rows, key=_order):
+        methods = rows[key]["methods"]
+        cells = [methods[c]["relative_to_none"]["median"] if c in methods else None for c in CONTROLLERS]
+        lines.append([*key.split("/")[:1], key.split("/")[3], *key.split("/")[1:3],
+                      methods["none"]["error"]["median"], *cells])
+    return markdown_table(header, lines)
+
+
+def write_summary(out: str, command: str, wall_s: float | None) -> dict:
+    rows = summary(out)
+    studies_s = sum(r["studies_wall_s"] for r in rows.values())
+    doc = {"command": command, "wall_s": wall_s, "studies_wall_s": studies_s, "machine": cpu_model(), "settings": rows}
+    ckpt_lib.write_json_atomic(os.path.join(out, "control_summary.json"), doc)
+    violations = sum(m["bound_violations"] for r in rows.values() for m in r["methods"].values())
+    text = (f"# Control grid\n\n`{command}`\n\nMedian over initial states (and model seeds) of the closed-loop error "
+            f"relative to no control (1 = no better than doing nothing, 0 = perfect). This command: {fmt(wall_s)} s; "
+            f"the studies it found: {fmt(studies_s)} s, on {cpu_model()}; input-bound violations in all loops: {violations}.\n\n{summary_table(rows)}\n")
+    ckpt_lib.write_atomic(os.path.join(out, "control_summary.md"), text)
+    return doc

@@ -1,0 +1,77 @@
+"""The control study and its command on a tiny trained run: every controller scored, the files
+written, the bound kept; bad arguments refused in one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from experiments import control as command
+from tcblran_jax import config as config_lib
+from tcblran_jax import run as run_lib
+from tcblran_jax.config import ConfigError
+from tcblran_studies import control_grid, control_report
+
+from helpers import cli
+
+TINY = {"train": {"seeds": 2, "epochs": 10}, "model": {"hidden": 16, "ensemble": "median"}, "peers": ["dmdc"],
+        "run": {"log_every": 5, "checkpoint_every": 5}}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("grid") / "paper" / "runs" / "tiny")
+    run_lib.train_and_evaluate(config_lib.to_config(TINY), out)
+    return out
+
+
+def _command(run_dir, out, **control):
+    base = OmegaConf.structured(command.ControlCommand)
+    return OmegaConf.merge(base, {"run_dir": run_dir, "out": out,
+                                  "control": {"num_ics": 2, "steps": 4, "seeds": 1, "horizon": 3, **control}})
+
+
+@pytest.mark.slow  # trains a run and compiles six closed loops (about a minute on 2 cores)
+def test_the_study_scores_every_controller_and_writes_its_files(run_dir, tmp_path):
+    paths = command.run(_command(run_dir, str(tmp_path / "track")))
+    assert all(os.path.isfile(p) for p in paths)
+    with open(tmp_path / "track" / control_report.RESULTS) as f:
+        results = json.load(f)
+    methods = results["methods"]
+    assert list(methods) == ["none", "oracle", "edmdc", "bilinear_edmd", "tcblran", "tcblran_median"]
+    assert results["num_ics"] == 2 and results["steps"] == 4 and results["mpc"]["u_max"] == 0.15
+    assert all(m["bound_violations"] == 0 and m["max_abs_u"] <= 0.15 for m in methods.values())
+    assert methods["none"]["relative_to_none"]["median"] == 1.0
+    assert methods["oracle"]["relative_to_none"]["max"] < 0.5  # the true model tracks
+    assert np.shape(methods["tcblran"]["per_ic"]) == (1, 2) and np.shape(methods["oracle"]["per_ic"]) == (1, 2)
+    assert methods["tcblran"]["solve_ms"]["median"] > 0
+
+
+@pytest.mark.slow
+def test_the_grid_summary_reads_the_studies(run_dir, tmp_path):
+    out = os.path.dirname(os.path.dirname(os.path.dirname(run_dir)))
+    runs = control_grid.run_dirs(out, "paper", ["pendulum"], ["clean"])
+    make = lambda task, u_max: command.setting(OmegaConf.to_object(OmegaConf.merge(  # noqa: E731
+        OmegaConf.structured(command.ControlSettings), {"task": task, "num_ics": 2, "steps": 3, "seeds": 1,
+                                                        "horizon": 2})), u_max)
+    control_grid.run_studies(out, "paper", "regulate", runs, make, log=lambda _: None)
+    doc = control_grid.write_summary(out, "test", 1.0)
+    assert list(doc["settings"]) == ["paper/pendulum/clean/regulate"]
+    assert "| paper | regulate | pendulum | clean |" in pathlib.Path(out, "control_summary.md").read_text()
+
+
+@pytest.mark.parametrize("field, value, message", [("num_ics", 0, "control.num_ics=0"), ("steps", -1, "control.steps=-1")])
+def test_bad_study_sizes_are_refused(field, value, message):
+    with pytest.raises(ConfigError, match=message):
+        command.setting(command.ControlSettings(**{field: value}), 0.15)
+
+
+def test_the_command_refuses_a_folder_that_is_not_a_run(tmp_path):
+    proc = cli("experiments.control", f"run_dir={tmp_path}")
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "holds no results.json" in proc.stderr

@@ -8,7 +8,6 @@ in docs/control.md come from the default pendulum run, `python -m experiments.ru
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import numpy as np
@@ -47,15 +46,12 @@ def measure(run_dir: str, *, steps: int = 60, solves: int = 200, seeds: int = 3)
 
 def _row(setting, problem, name, predictor, free_error, solves: int) -> dict:
     control_lib.closed_loop(setting.mpc, predictor, problem.plant, problem.x0, problem.reference)  # compile
-    start = time.perf_counter()
-    loop = control_lib.closed_loop(setting.mpc, predictor, problem.plant, problem.x0, problem.reference)
-    wall = time.perf_counter() - start
-    error, _ = control_lib.task_errors(setting.task, loop.x, problem.reference)
-    replay = dataclasses.replace(setting, steps=None)
-    count = loop.u[..., 0].size
-    return {"controller": name, "loops": int(count // loop.u.shape[-2]), "loop_wall_s": wall,
-            "solves_per_s": count / wall, "relative_to_none_median": float(np.median(error / free_error)),
-            "solve_ms": study_lib.timed_solves(replay, predictor, problem, loop, solves)}
+    x, scores = study_lib.run_controller(dataclasses.replace(setting, timed_solves=solves), problem, predictor,
+                                         free_error)
+    loops, steps = int(np.prod(x.shape[:-2])), x.shape[-2] - 1
+    return {"controller": name, "loops": loops, "loop_wall_s": scores["loop_wall_s"],
+            "solves_per_s": loops * steps / scores["loop_wall_s"],
+            "relative_to_none_median": scores["relative_to_none"]["median"], "solve_ms": scores["solve_ms"]}
 
 
 def table(results: dict) -> str:

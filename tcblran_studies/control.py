@@ -104,23 +104,26 @@ def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
     steps = prob.reference.shape[1] - 1
     free = control_lib.free_response(prob.plant, prob.x0, steps)
     free_error, free_vs_time = control_lib.task_errors(setting.task, free, prob.reference)
-    methods = {"none": score(free_error, free_vs_time, free_error, np.zeros((prob.x0.shape[0], steps, 1)),
-                             setting.mpc.u_max)}
+    no_input = np.zeros((prob.x0.shape[0], steps, prob.plant.system.input_dim))
+    methods = {"none": score(free_error, free_vs_time, free_error, no_input, setting.mpc.u_max)}
     trajectories = {"none": free}
     for name, predictor in prob.controllers.items():
-        start = time.perf_counter()
-        loop = control_lib.closed_loop(setting.mpc, predictor, prob.plant, prob.x0, prob.reference)
-        wall = time.perf_counter() - start
-        error, vs_time = control_lib.task_errors(setting.task, loop.x, prob.reference)
-        methods[name] = score(error, vs_time, free_error, loop.u, setting.mpc.u_max) | {
-            "members": predictor.members, "loop_wall_s": wall,
-            "iterations_per_step": quantiles(loop.iterations),
-            "solve_ms": timed_solves(setting, predictor, prob, loop, setting.timed_solves)}
-        trajectories[name] = loop.x
-    return {"run": prob.info, "task": str(setting.task), "mpc": jsonable(dataclasses.asdict(setting.mpc)),
+        trajectories[name], methods[name] = run_controller(setting, prob, predictor, free_error)
+    return {"run": prob.info, "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
             "snr_db": setting.snr_db, "num_ics": int(prob.x0.shape[0]), "steps": steps,
             "methods": methods, "wall_s": time.perf_counter() - t0,
             "backend": jax.default_backend()}, trajectories, prob.reference
+
+
+def run_controller(setting: Setting, prob: Problem, predictor, free_error) -> tuple[np.ndarray, dict]:
+    """One controller's closed loops from every initial state: their states and their scores."""
+    start = time.perf_counter()
+    loop = control_lib.closed_loop(setting.mpc, predictor, prob.plant, prob.x0, prob.reference)
+    wall = time.perf_counter() - start
+    error, vs_time = control_lib.task_errors(setting.task, loop.x, prob.reference)
+    return loop.x, score(error, vs_time, free_error, loop.u, setting.mpc.u_max) | {
+        "members": predictor.members, "loop_wall_s": wall, "iterations_per_step": quantiles(loop.iterations),
+        "solve_ms": timed_solves(setting, predictor, prob, loop, setting.timed_solves)}
 
 
 def score(error, vs_time, free_error, u, u_max: float) -> dict:
@@ -160,6 +163,3 @@ def timed_solves(setting: Setting, predictor, prob: Problem, loop, count: int) -
             warm, u_prev = np.concatenate([u_plan[1:], u_plan[-1:]]), np.asarray(loop.u[0, k])
     return quantiles(times)
 
-
-def jsonable(d: dict) -> dict:
-    return {k: (str(v) if isinstance(v, str) else v) for k, v in d.items()}

@@ -80,10 +80,10 @@ def summary_table(rows: dict) -> str:
     header = ["regime", "task", "system", "noise", "no-control error", *CONTROLLERS]
     lines = []
     for key in sorted(rows, key=_order):
+        regime, system, noise, task = key.split("/")
         methods = rows[key]["methods"]
         cells = [methods[c]["relative_to_none"]["median"] if c in methods else None for c in CONTROLLERS]
-        lines.append([*key.split("/")[:1], key.split("/")[3], *key.split("/")[1:3],
-                      methods["none"]["error"]["median"], *cells])
+        lines.append([regime, task, system, noise, methods["none"]["error"]["median"], *cells])
     return markdown_table(header, lines)
 
 

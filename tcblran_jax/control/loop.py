@@ -46,7 +46,7 @@ class ClosedLoop(NamedTuple):
 
 def closed_loop(mpc: MPC, predictor: Predictor, plant: Plant, x0, reference, *, seed: int = 0) -> ClosedLoop:
     """Run MPC from each initial state `x0 (N, d)` along `reference (N, K+1, d)` for K steps."""
-    x0, reference = check_loop(mpc, predictor, plant, x0, reference)
+    x0, reference = check_loop(predictor, plant, x0, reference)
     keys = jax.random.split(jax.random.key(seed), x0.shape[0])
     with jax.enable_x64(True):
         out = _run(mpc, plant.system, float(plant.dt), plant.rtol, plant.atol, predictor,
@@ -95,7 +95,7 @@ def _one_loop(mpc, system, dt, rtol, atol, predictor, basis, noise_std, x0, ref,
     return jnp.concatenate([x0[None], xs]), us, iterations
 
 
-def check_loop(mpc: MPC, predictor: Predictor, plant: Plant, x0, reference):
+def check_loop(predictor: Predictor, plant: Plant, x0, reference):
     """Refuse a loop whose pieces do not fit (a one-line error naming the piece)."""
     x0, reference = np.asarray(x0, np.float64), np.asarray(reference, np.float64)
     d, m = plant.system.state_dim, plant.system.input_dim
@@ -114,5 +114,4 @@ def check_loop(mpc: MPC, predictor: Predictor, plant: Plant, x0, reference):
             raise DataError(f"{name} is not finite")
     if not (np.isfinite(plant.noise_std) and plant.noise_std >= 0):
         raise ConfigError(f"noise_std={plant.noise_std!r} must be finite and >= 0")
-    del mpc
     return x0, reference

@@ -19,7 +19,7 @@ import numpy as np
 from tcblran_jax import model as model_lib
 from tcblran_jax import peers
 from tcblran_jax.config import ConfigError
-from tcblran_jax.learned import LearnedModel, ensemble_choice
+from tcblran_jax.learned import LearnedModel, ensemble_choice, ensemble_of
 from tcblran_jax.peers.models import _dictionary_plan
 from tcblran_jax.systems import ControlAffineSystem
 
@@ -65,8 +65,7 @@ def _row(a):
 
 def _ensemble_states(static, p, y, u):
     *one_static, kept, how = static
-    xs = jax.vmap(lambda q: _learned_states(tuple(one_static), q, y, u))(p)[np.asarray(kept)]
-    return jnp.mean(xs, axis=0) if how == "mean" else jnp.median(xs, axis=0)
+    return ensemble_of(jax.vmap(lambda q: _learned_states(tuple(one_static), q, y, u))(p), kept, how)
 
 
 def _state_head(spec, net, low, span, basis):

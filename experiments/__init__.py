@@ -4,7 +4,9 @@
   can be sharded across the cores;
 - turns on JAX's persistent compilation cache in `$XDG_CACHE_HOME/tcblran_jax/xla` (default
   `~/.cache/...`) unless `JAX_COMPILATION_CACHE_DIR` is set (set it empty to switch it off), so a
-  resumed run, a rerun or another grid cell of the same shape skips the XLA compile.
+  resumed run, a rerun or another grid cell of the same shape skips the XLA compile; every
+  executable is cached, however quick its compile (`JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`,
+  JAX's default 1 s, left out the simulator and the many small programs of a run's start).
 """
 
 import os as _os
@@ -22,3 +24,4 @@ if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""
 if "JAX_COMPILATION_CACHE_DIR" not in _os.environ:
     _cache = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
     _os.environ["JAX_COMPILATION_CACHE_DIR"] = _os.path.join(_cache, "tcblran_jax", "xla")
+_os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")

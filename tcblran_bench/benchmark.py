@@ -26,8 +26,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from omegaconf import OmegaConf
 
-from tcblran_bench.instruments import cpu_meter, machine_info, read_text, reset_peak_rss, rss_mb, run_log, status_mb, timed
+from tcblran_bench.instruments import cpu_meter, machine_info, read_text, reset_peak_rss, rss_mb, status_mb, timed
 from tcblran_bench.report import format_report
 from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
@@ -49,14 +50,16 @@ SETTINGS = {  # the paper settings whose step time is measured
     "vdp": ("system=vdp", "noise=clean", "model=tcblran"),
 }
 GRID = tuple((s, n, m) for s in SYSTEMS for n in NOISES for m in PAPER_MODELS)  # what reproduce runs
-TARGETS = {  # the issue's targets on a 2-core CPU, float32
-    "real_loop_ms_per_step": 4.0,  # 10 pendulum seeds, everything in the loop amortised per step
-    "real_loop_vs_single_loop": 0.2,  # ... over the 10 x single-seed loop of the same run
-    "compile_s": 2.0,  # the train-step chunk, per setting
+TARGETS = {  # issue 15's targets on a 2-core CPU, float32
+    "startup_cold_s": 12.0,  # the default run (`python -m experiments.run`), wall, empty compilation cache
+    "startup_warm_s": 7.0,  # ... with the persistent compilation cache warm
+    "real_vs_chunk_pendulum": 1.1,  # the real loop's ms/step (compiles excluded) over the chunk's alone
+    "real_vs_chunk_vdp": 1.1,
+    "real_vs_torch": 0.5,  # 10 pendulum seeds: the real loop's ms/step over PyTorch's bmm step
     "grid_s": 480.0,  # the full paper grid, wall
     "memory_mb": 2048.0,  # peak host RSS of the 20-seed VdP program
 }
-PARTS = ("real", "grid", "memory", "cache")  # what --skip may leave out
+PARTS = ("real", "grid", "memory", "startup")  # what --skip may leave out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,12 +294,25 @@ def loop_counts(r: config_lib.RunConfig, epochs: int) -> dict:
     return {"chunks": len(ends), "checkpoints": sum(e % r.checkpoint_every == 0 or e == epochs for e in ends)}
 
 
+RUN_IN_SUBPROCESS = """
+import experiments, json, sys
+from tcblran_jax import config, run
+run.train_and_evaluate(config.to_config(json.load(open(sys.argv[1]))), sys.argv[2])
+"""
+
+
 def timed_run(cfg: config_lib.Config) -> tuple[dict, float]:
-    """`run_lib.train_and_evaluate` of `cfg` into a temporary folder, cold: `(its timing.json, wall s)`."""
-    jax.clear_caches()  # compile cold, as in a fresh process
-    with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp, run_log(os.path.join(tmp, "run.log")):
-        _, total = timed(run_lib.train_and_evaluate, cfg, tmp)
-        return json.loads(read_text(os.path.join(tmp, run_lib.TIMING))), total
+    """`run_lib.train_and_evaluate` of `cfg` in a fresh process (as a user runs it; inside this
+    one, after the step measurements, VdP trained 20 % slower), into a temporary folder, cold
+    (this process's environment has the persistent cache off): `(its timing.json, wall s)`."""
+    with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp:
+        path = os.path.join(tmp, "config.json")
+        with open(path, "w") as f:
+            json.dump(OmegaConf.to_container(OmegaConf.structured(cfg)), f)
+        run_dir = os.path.join(tmp, "run")
+        _, total = timed(subprocess.run, [sys.executable, "-c", RUN_IN_SUBPROCESS, path, run_dir], cwd=REPO,
+                         check=True, capture_output=True)
+        return json.loads(read_text(os.path.join(run_dir, run_lib.TIMING))), total
 
 
 def real_run(setting: Setting, plan: Plan) -> dict:
@@ -436,20 +452,36 @@ def project_grid(classes: dict, overrides) -> dict:
             "unprojected": missing, "models": sum(c["seeds"] for c in cells)}
 
 
-def cache_probe(overrides, epochs: int) -> dict:
-    """Compile seconds of `experiments.run` (pendulum) in two fresh processes sharing an empty
-    persistent compilation cache: cold, then warm (a rerun, a resumed run, another process)."""
+def startup_probe(overrides) -> dict:
+    """The default run (`python -m experiments.run`, the README's first command's job) in two fresh
+    processes sharing an empty persistent compilation cache: cold, then warm. Wall seconds of each
+    process and its `timing.json`."""
     out = {}
-    with tempfile.TemporaryDirectory(prefix="tcblran-cache-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="tcblran-startup-") as tmp:
         env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=os.path.join(tmp, "cache"))
         for label in ("cold", "warm"):
             run_dir = os.path.join(tmp, label)
-            command = [sys.executable, "-m", "experiments.run", f"hydra.run.dir={run_dir}", f"train.epochs={epochs}",
-                       f"run.log_every={epochs}", *overrides]
-            subprocess.run(command, cwd=REPO, env=env, check=True, capture_output=True)
-            timing = json.loads(read_text(os.path.join(run_dir, run_lib.TIMING)))
-            out[label] = {"compile_s": timing["compile_s"], "init_s": timing["init_s"]}
+            command = [sys.executable, "-m", "experiments.run", f"hydra.run.dir={run_dir}", *overrides]
+            _, wall = timed(subprocess.run, command, cwd=REPO, env=env, check=True, capture_output=True)
+            out[label] = {"wall_s": wall, "timing": json.loads(read_text(os.path.join(run_dir, run_lib.TIMING)))}
     return out
+
+
+def torch_step(python: str, setting: Setting, seeds: int) -> dict:
+    """`tcblran_bench/torch_step.py` (PyTorch, seeds batched with bmm) in the Python `python`, on
+    the shapes and optimiser settings of `setting`: its JSON, with 1 and `seeds` seeds."""
+    cfg, spec = setting.step_cfg, setting.step_cfg.spec
+    flags = {"obs-dim": spec.obs_dim, "hidden": spec.hidden, "depth": spec.depth, "latent-dim": spec.latent_dim,
+             "input-dim": spec.input_dim, "batch": cfg.batch_size, "horizon": cfg.weights.horizon, "lr": cfg.lr,
+             "weight-decay": cfg.weight_decay, "grad-clip": cfg.grad_clip, "gamma-tc": cfg.weights.gamma_tc}
+    script = os.path.join(os.path.dirname(__file__), "torch_step.py")
+    command = [python, script, f"--seeds=1,{seeds}", *(f"--{k}={v}" for k, v in flags.items())]
+    return json.loads(subprocess.run(command, check=True, capture_output=True, text=True).stdout)
+
+
+def torch_reference(python: str, script: str) -> dict:
+    """A PyTorch reference script of the same step, run as given (its JSON on stdout)."""
+    return json.loads(subprocess.run([python, script], check=True, capture_output=True, text=True).stdout)
 
 
 def measure_grid(overrides) -> dict:
@@ -513,24 +545,36 @@ def default_rows(results: dict, name: str) -> list[dict]:
     return [r for r in rows if r["batching"] == rows[0]["batching"]] if rows else []
 
 
+def real_vs_chunk(results: dict, name: str) -> float | None:
+    """The real loop's ms/step (compiles and state init excluded) over the compiled chunk's alone,
+    for the real run's seed count and batching."""
+    run = results["real"].get(name)
+    row = next((r for r in default_rows(results, name) if run and r["seeds"] == run["seeds"]), None)
+    return run["loop_ms_per_step"] / row["vmapped"]["median_ms"] if row else None
+
+
+def real_vs_torch(results: dict) -> float | None:
+    """The pendulum real loop's ms/step over the PyTorch step's for the same seed count."""
+    run, torch = results["real"].get("pendulum"), results.get("torch")
+    if not (run and torch):
+        return None
+    return run["loop_ms_per_step"] / torch["ms_per_step"][str(run["seeds"])]
+
+
 def check_targets(results: dict) -> list[dict]:
     """Each target of the issue with its measured value and whether it is met (None: not measured)."""
-    run = results["real"].get("pendulum")
-    row = next((r for r in default_rows(results, "pendulum") if run and r["seeds"] == run["seeds"]), None)
-    ms = run["full_all_in_ms_per_step"] if run else None
-    ratio = ms / row["loop"]["median_ms"] if ms is not None and row else None
-    compiles = [r["vmapped"]["compile_s"] for name in results["steps"] for r in default_rows(results, name)
-                if r["seeds"] == results["settings"][name]["seeds"]]
+    startup = results.get("startup", {})
     projected, measured = results.get("grid", {}), results.get("grid_measured", {})
     grid_measured = measured.get("wall_s") if measured.get("returncode") == 0 else None
     grid = grid_measured or (projected["total_s"] if projected.get("complete") else None)
-    mem = results.get("memory", {}).get("peak_rss_mb")
-    extrapolated = "extrapolated from a shorter run" if run and run["full_run_extrapolated"] else "measured"
     values = {
-        "real_loop_ms_per_step": (ms, extrapolated), "real_loop_vs_single_loop": (ratio, extrapolated),
-        "compile_s": (max(compiles) if compiles else None, "the slowest setting"),
+        "startup_cold_s": (startup.get("cold", {}).get("wall_s"), "wall of a fresh process"),
+        "startup_warm_s": (startup.get("warm", {}).get("wall_s"), "wall of a fresh process"),
+        "real_vs_chunk_pendulum": (real_vs_chunk(results, "pendulum"), "same run"),
+        "real_vs_chunk_vdp": (real_vs_chunk(results, "vdp"), "same run"),
+        "real_vs_torch": (real_vs_torch(results), "same run"),
         "grid_s": (grid, "measured" if grid_measured else "projected"),
-        "memory_mb": (mem, "whole process, data build included"),
+        "memory_mb": (results.get("memory", {}).get("peak_rss_mb"), "whole process, data build included"),
     }
     return [{"target": k, "limit": TARGETS[k], "value": v, "met": None if v is None else bool(v <= TARGETS[k]),
              "note": note if v is not None else "not measured"} for k, (v, note) in values.items()]
@@ -560,6 +604,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     add("--json", default=None, metavar="PATH", help="also write every number to PATH")
     add("--measure-grid", action="store_true", help="also run and time experiments.reproduce (long)")
     add("--skip", default="", help=f"comma list of parts to skip: {', '.join(PARTS)}")
+    add("--torch-python", default=None, metavar="PYTHON",
+        help="a Python with torch (the [bench] extra, e.g. its own venv): also time the PyTorch step there")
+    add("--torch-reference", default=None, metavar="SCRIPT",
+        help="with --torch-python: also run this PyTorch reference script of the step (prints JSON)")
     add("overrides", nargs="*", help="Hydra overrides applied to every setting, e.g. train.seeds=4")
     args = parser.parse_args(argv)
     if sorted(set(_comma(args.settings)) - set(SETTINGS)) or not _comma(args.settings):
@@ -613,6 +661,11 @@ def run(args: argparse.Namespace) -> dict:
                                      "shape": shape_key(settings[name].step_cfg)}
         with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, one program vs a loop"):
             results["steps"][name] = measure_steps(settings[name], plan)
+        if name == "pendulum" and args.torch_python:  # right after the JAX steps: the machine's speed drifts
+            with stage(results, "torch", f"the PyTorch step in {args.torch_python}"):
+                results["torch"] = torch_step(args.torch_python, settings[name], cfg.train.seeds)
+                if args.torch_reference:
+                    results["torch"]["reference"] = torch_reference(args.torch_python, args.torch_reference)
         if "real" not in skip:
             with stage(results, f"{name}/real", "run_lib.train_and_evaluate"):
                 results["real"][name] = real_run(settings[name], plan)
@@ -625,9 +678,9 @@ def run(args: argparse.Namespace) -> dict:
     if "memory" not in skip:
         with stage(results, "memory", f"vdp, {plan.memory_seeds} seeds, in a subprocess"):
             results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, args.overrides)
-    if "cache" not in skip:
-        with stage(results, "cache", "step compile, cold and from the persistent cache, in subprocesses"):
-            results["cache"] = cache_probe(args.overrides, plan.chunk_epochs or 50)
+    if "startup" not in skip:
+        with stage(results, "startup", "the default run, cold and from the persistent cache, in subprocesses"):
+            results["startup"] = startup_probe(args.overrides)
     results["machine"] |= {"load_avg_end": list(os.getloadavg()), "peak_rss_mb": rss_mb()}
     results["targets"] = check_targets(results)
     return results

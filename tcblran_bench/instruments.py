@@ -7,7 +7,6 @@ the phases of a training run are timed by the trainer itself (`timing.json`).
 from __future__ import annotations
 
 import contextlib
-import logging
 import os
 import platform
 import resource
@@ -74,24 +73,6 @@ def timed(fn, *args, **kwargs):
     t0 = time.perf_counter()
     out = fn(*args, **kwargs)
     return out, time.perf_counter() - t0
-
-
-@contextlib.contextmanager
-def run_log(path: str):
-    """Send the `tcblran_jax` logger to `path` at INFO, as a Hydra run does, for the duration."""
-    logger = logging.getLogger("tcblran_jax")
-    handler = logging.FileHandler(path)
-    handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
-    old = logger.level, logger.propagate
-    logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
-    logger.propagate = False  # the file only: keep the benchmark's own output readable
-    try:
-        yield
-    finally:
-        logger.removeHandler(handler)
-        logger.level, logger.propagate = old
-        handler.close()
 
 
 def read_text(path: str) -> str:

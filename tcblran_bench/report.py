@@ -33,10 +33,10 @@ def real_table(real: dict) -> str:
              r["rest_s"], r["checkpoints"], r["checkpoint_save_s"], r["train_ms_per_step"], r["all_in_ms_per_step"],
              r["loop_ms_per_step"], r["data_s"], r["eval_s"], r["peers_s"], r["results_s"], r["full_epoch_s"] * 1e3,
              r["full_all_in_ms_per_step"], r["full_run_s"], r["full_run_extrapolated"]] for n, r in real.items()]
-    return ("### real training loop (`run_lib.train_and_evaluate`, the trainer's own phase timings)\n\n"
+    return ("### real training loop (`run_lib.train_and_evaluate` in a fresh process, the trainer's own phase timings)\n\n"
             "train wall = step compile + train + state init (its compile, mostly) + rest (metrics, checkpoints, "
             "placement, logging); all-in ms/step = (train wall - step compile) / steps; no-compile ms/step = "
-            "(train + rest) / steps; results = the result files; a shorter run is extrapolated to the "
+            "(train + rest) / steps; results = the process start (imports) and the result files; a shorter run is extrapolated to the "
             "full one (compiles, data, evaluation and results once, the rest scaled)\n\n" + md_table(
                 ["setting", "S", "epochs", "steps", "train wall s", "step compile s", "train s", "state init s",
                  "rest s", "ckpts", "s/ckpt", "train ms/step", "all-in ms/step", "no-compile ms/step", "data s",
@@ -93,7 +93,8 @@ def format_report(results: dict) -> str:
     parts.append("### dataset simulation (`build_dataset`)\n\n" + md_table(
         ["setting", "first call s", "second call s"],
         [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
-    optional = {"grid": grid_table, "grid_measured": measured_grid_line, "memory": memory_line, "cache": cache_line}
+    optional = {"grid": grid_table, "grid_measured": measured_grid_line, "memory": memory_line,
+                "startup": startup_table, "torch": torch_line}
     parts += [write(results[part]) for part, write in optional.items() if results.get(part)]  # parts run on request
     note = f"overrides {results['overrides']} in effect: not the paper settings\n\n" if results["overrides"] else ""
     parts.append("### targets\n\n" + note + md_table(
@@ -102,9 +103,24 @@ def format_report(results: dict) -> str:
     return "\n\n".join(parts)
 
 
-def cache_line(probe: dict) -> str:
-    """The cache probe as one line."""
-    c, w = probe["cold"], probe["warm"]
-    return (f"### persistent compilation cache (pendulum, `experiments.run` in fresh processes)\n\n"
-            f"train-step compile: cold {c['compile_s']:.2f} s, warm {w['compile_s']:.2f} s; "
-            f"parameter/optimiser init: cold {c['init_s']:.2f} s, warm {w['init_s']:.2f} s")
+PHASES = ("data_s", "init_s", "compile_s", "train_s", "checkpoint_s", "metrics_s", "eval_s", "peers_s")
+
+
+def startup_table(probe: dict) -> str:
+    """The default run cold and warm: wall and the phases of its `timing.json`."""
+    rows = [[label, r["wall_s"], *(r["timing"].get(k) for k in PHASES),
+             r["wall_s"] - sum(r["timing"].get(k, 0.0) for k in PHASES)] for label, r in probe.items()]
+    return ("### start-up: the default run (`python -m experiments.run`) in a fresh process\n\n"
+            "cold: an empty persistent compilation cache; warm: the cache the cold run filled; "
+            "rest = imports, Hydra, placement, the figure and files\n\n"
+            + md_table(["cache", "wall s", *(k.removesuffix("_s") + " s" for k in PHASES), "rest s"], rows))
+
+
+def torch_line(torch: dict) -> str:
+    """The PyTorch step (and the reference script, when run) in one line."""
+    ms = ", ".join(f"{s} seed(s) {v:.2f} ms/step" for s, v in torch["ms_per_step"].items())
+    text = f"### PyTorch {torch['torch']} ({torch['threads']} threads), seeds batched with bmm\n\n{ms}"
+    if "reference" in torch:
+        ref = torch["reference"]
+        text += "; the reference script: " + ", ".join(f"{k} {v:.2f}" for k, v in ref.items() if k.endswith("_ms"))
+    return text

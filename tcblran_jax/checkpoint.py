@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import logging
@@ -89,28 +90,45 @@ def _cast_like(like: Any, tree: Any) -> Any:
 class Checkpoints:
     """An orbax `CheckpointManager` keyed by epoch, holding `{"state", "meta"}`.
 
-    Saves are synchronous, so a finished save is complete on disk; orbax writes each step to a
-    temporary directory and renames it, so a killed save leaves nothing that `latest` returns.
-    Orbax does not checksum what it restores, so each save records a digest of its files and
-    `restore` refuses a checkpoint whose files no longer match it (or that has none).
+    `save` returns once the arrays are copied to host memory; a background thread then runs
+    orbax's synchronous save and records a digest of the files, while training goes on. Every
+    other method, and the next save, first waits for it (and raises what it raised). Orbax
+    writes each step to a temporary directory and renames it, so a killed save leaves nothing
+    that `latest` returns. Orbax does not checksum what it restores, so each save records a
+    digest of its files and `restore` refuses a checkpoint whose files no longer match it.
+    (Orbax's own async saves run their post-finalization callback before that rename, so the
+    digest could not be written there: hence the thread.)
     """
 
     def __init__(self, directory: str, max_to_keep: int | None = 2):
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep, enable_async_checkpointing=False, cleanup_tmp_directories=True
         )
+        self._writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
+        self._pending: concurrent.futures.Future | None = None
         self._manager = ocp.CheckpointManager(os.path.abspath(directory), options=options)
 
     def save(self, epoch: int, state: Any, meta: dict, params: Any = None) -> None:
-        """Save `state` and `meta` at `epoch`, and `params` as an item of its own (what a loaded
-        model reads: no optimiser state)."""
-        items = {"state": ocp.args.StandardSave(jax.tree.map(np.asarray, state)), "meta": ocp.args.JsonSave(meta)}
+        """Start saving `state` and `meta` at `epoch`, and `params` as an item of its own (what a
+        loaded model reads: no optimiser state); the files are written in the background."""
+        host = lambda tree: jax.tree.map(lambda x: np.array(x, copy=True), tree)  # the device buffers are donated next
+        items = {"state": ocp.args.StandardSave(host(state)), "meta": ocp.args.JsonSave(meta)}
         if params is not None:
-            items["params"] = ocp.args.StandardSave(jax.tree.map(np.asarray, params))
+            items["params"] = ocp.args.StandardSave(host(params))
+        self.wait()
+        self._pending = self._writer.submit(self._write, epoch, items)
+
+    def _write(self, epoch: int, items: dict) -> None:
         self._manager.save(epoch, args=ocp.args.Composite(**items), force=True)
         self._manager.wait_until_finished()
         step = self._step_dir(epoch)
         write_atomic(os.path.join(step, DIGEST), folder_digest(step))
+
+    def wait(self) -> None:
+        """Block until the save in flight is on disk with its digest; raise what it raised."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
 
     def _step_dir(self, epoch: int) -> str:
         return os.path.join(str(self._manager.directory), str(epoch))
@@ -121,6 +139,7 @@ class Checkpoints:
         A checkpoint without a digest was killed after orbax had finished it (complete, by orbax's
         rename) and before its digest was written: it is used, unverified, with a warning.
         """
+        self.wait()
         step = self._step_dir(epoch)
         try:
             with open(os.path.join(step, DIGEST)) as f:
@@ -134,12 +153,15 @@ class Checkpoints:
 
     def meta(self, epoch: int) -> dict:
         """The metadata saved with checkpoint `epoch` (not verified)."""
+        self.wait()
         return dict(self._manager.restore(epoch, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
 
     def latest_epoch(self) -> int | None:
+        self.wait()
         return self._manager.latest_step()
 
     def all_epochs(self) -> list[int]:
+        self.wait()
         return list(self._manager.all_steps())
 
     def restore(self, epoch: int, like: Any) -> tuple[Any, dict]:
@@ -159,6 +181,7 @@ class Checkpoints:
 
     def set_aside(self, epoch: int) -> str:
         """Move an unreadable checkpoint out of the manager's folder (kept for inspection)."""
+        self.wait()
         src = os.path.join(self._manager.directory, str(epoch))
         dst = os.path.join(os.path.dirname(str(self._manager.directory)), UNREADABLE, str(epoch))
         os.makedirs(os.path.dirname(dst), exist_ok=True)
@@ -168,4 +191,7 @@ class Checkpoints:
         return dst
 
     def close(self) -> None:
+        """Wait for the save in flight, then release the manager."""
+        self.wait()
+        self._writer.shutdown()
         self._manager.close()

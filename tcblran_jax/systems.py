@@ -116,26 +116,31 @@ def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, 
     return jnp.repeat(levels, hold, axis=0)[:num_steps]
 
 
-def interval_step(system: ControlAffineSystem, x: Array, u_k: Array, t0, dt: float, *, rtol: float, atol: float) -> Array:
-    """The state after `dt` from `x` under the input `u_k` held constant (one adaptive Dopri8 solve, jittable)."""
+def interval_step(system: ControlAffineSystem, x: Array, u_k: Array, dt: float, *, rtol: float, atol: float) -> Array:
+    """The state after `dt` from `x` under the input `u_k` held constant (one adaptive Dopri8 solve,
+    jittable); NaN where the solve failed.
+
+    The systems are autonomous, so every interval is solved on `[0, dt]`. No check is left in the
+    compiled program as a host callback (diffrax's checks of a traced `t0` and of its result, with
+    `throw=True`, are), because JAX never puts an executable that holds one in its persistent
+    compilation cache; `simulate` raises on the NaN instead.
+    """
     term = diffrax.ODETerm(lambda t, x, u_k: system.vector_field(x, u_k))
     sol = diffrax.diffeqsolve(
-        term, diffrax.Dopri8(), t0, t0 + dt, dt / 4, x, args=u_k,
+        term, diffrax.Dopri8(), 0.0, dt, dt / 4, x, args=u_k,
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol), saveat=diffrax.SaveAt(t1=True),
-        max_steps=4096,
+        max_steps=4096, throw=False,
     )
-    return sol.ys[-1]
+    return jnp.where(sol.result == diffrax.RESULTS.successful, sol.ys[-1], jnp.nan)
 
 
-@functools.partial(jax.jit, static_argnames=("system", "rtol", "atol"))
+@functools.partial(jax.jit, static_argnames=("system", "dt", "rtol", "atol"))
 def _simulate(system, x0, u, dt, rtol, atol):
-    def interval(x, tu):
-        t0, u_k = tu
-        x1 = interval_step(system, x, u_k, t0, dt, rtol=rtol, atol=atol)
+    def interval(x, u_k):
+        x1 = interval_step(system, x, u_k, dt, rtol=rtol, atol=atol)
         return x1, x1
 
-    ts = dt * jnp.arange(u.shape[0], dtype=x0.dtype)
-    _, xs = jax.lax.scan(interval, x0, (ts, u))
+    _, xs = jax.lax.scan(interval, x0, u)
     return jnp.concatenate([x0[None], xs], axis=0)
 
 
@@ -154,8 +159,11 @@ def simulate(system: ControlAffineSystem, x0, u, dt: float, *, rtol: float = 1e-
     if dt <= 0:
         raise ValueError(f"dt must be positive, got {dt}")
     with jax.enable_x64(True):
-        fn = functools.partial(_simulate, system, dt=dt, rtol=rtol, atol=atol)
+        fn = functools.partial(_simulate, system, dt=float(dt), rtol=rtol, atol=atol)
         for _ in range(x0.ndim - 1):
             fn = jax.vmap(fn)
-        xs = fn(jnp.asarray(x0), jnp.asarray(u))
-        return np.asarray(xs)
+        xs = np.asarray(fn(jnp.asarray(x0), jnp.asarray(u)))
+    if not np.isfinite(xs).all():
+        raise ValueError(f"the {system.name} simulation failed (the state left every bound, or an interval "
+                         "needed more than 4096 solver steps)")
+    return xs

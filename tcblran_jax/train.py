@@ -13,6 +13,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax.sharding import Mesh, PartitionSpec
 
@@ -75,7 +76,7 @@ class StepConfig:
 
 # The numbers a compiled chunk takes as arguments rather than constants, so that grid settings
 # differing only in them (BLRAN / tcBLRAN, clean / noisy, pendulum / Duffing, Table I weights)
-# share one executable. (`gamma_stab` stays static: at 0 the penalty is not traced at all.)
+# share one executable. (`gamma_stab` and `gamma_ed` stay static: at 0 their terms are not traced at all.)
 TRACED = ("lr", "lr_decay", "weight_decay", "grad_clip", "tc_start_epoch")
 TRACED_WEIGHTS = ("gamma_id", "gamma_fwd", "gamma_tc", "stab_radius", "u_bound")
 
@@ -184,26 +185,24 @@ def run_chunk(state, windows, first_epoch, hyper, *, cfg: StepConfig, num_epochs
         state, windows, first_epoch, hyper)
 
 
-def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
-    """Stacked training states: parameters, optimiser state, divergence flags, shuffle keys.
+def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig) -> TrainState:
+    """Stacked training states (host arrays): parameters, optimiser state, divergence flags, shuffle keys.
 
-    One compiled program per `compile_key(cfg)` (the optimiser state's structure does not depend
-    on the traced values).
+    Each seed is one call of a single compiled one-seed program (per `compile_key(cfg)`: the
+    optimiser state's structure does not depend on the traced values). Vmapped, the same init
+    compiled for 5 s on a 2-core CPU (the random draws), against 2 s for one seed and
+    milliseconds per call; the numbers are the same either way.
     """
-    return _init_seeds(init_keys, shuffle_keys, cfg=compile_key(cfg))
+    key = compile_key(cfg)
+    states = [_init_seed(init_keys[s], shuffle_keys[s], cfg=key) for s in range(init_keys.shape[0])]
+    return jax.tree.map(lambda *leaves: np.stack(leaves), *states)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig):
-    params = jax.vmap(functools.partial(model_lib.init_params, cfg.spec))(init_keys)
-    num = init_keys.shape[0]
-    return TrainState(
-        params=params,
-        opt_state=jax.vmap(cfg.optimizer.init)(params),
-        diverged=jnp.zeros((num,), bool),
-        diverged_epoch=jnp.full((num,), -1, jnp.int32),
-        shuffle_key=jax.vmap(jax.random.key_data)(shuffle_keys),
-    )
+def _init_seed(init_key, shuffle_key, *, cfg: StepConfig) -> TrainState:
+    params = model_lib.init_params(cfg.spec, init_key)
+    return TrainState(params=params, opt_state=cfg.optimizer.init(params), diverged=jnp.zeros((), bool),
+                      diverged_epoch=jnp.full((), -1, jnp.int32), shuffle_key=jax.random.key_data(shuffle_key))
 
 
 def windows_to_device(windows: Windows, horizon: int) -> Windows:

@@ -18,9 +18,18 @@ def test_report_and_targets_come_from_the_measurements():
         results = json.load(f)
     text = format_report(results)
     row = next(r for r in results["steps"]["pendulum"]["rows"] if r["seeds"] == 10)
-    assert f"| 10 | vmap | 2 | {row['vmapped']['median_ms']:.2f} |" in text
-    assert f"measured `experiments.reproduce`: {results['grid_measured']['wall_s']:.1f} s" in text
+    assert f"| 10 | {row['batching']} | 2 | {row['vmapped']['median_ms']:.2f} |" in text
+    assert f"| cold | {results['startup']['cold']['wall_s']:.2f} |" in text
+    assert f"10 seed(s) {results['torch']['ms_per_step']['10']:.2f} ms/step" in text
     targets = {t["target"]: t for t in benchmark.check_targets(results)}
-    assert targets["grid_s"]["value"] == results["grid_measured"]["wall_s"]
-    assert targets["grid_s"]["met"] is (results["grid_measured"]["wall_s"] <= 480)
-    assert targets["real_loop_ms_per_step"]["value"] == results["real"]["pendulum"]["full_all_in_ms_per_step"]
+    assert targets["startup_warm_s"]["value"] == results["startup"]["warm"]["wall_s"]
+    assert targets["startup_warm_s"]["met"] is (results["startup"]["warm"]["wall_s"] <= 7)
+    real = results["real"]["pendulum"]
+    assert targets["real_vs_torch"]["value"] == real["loop_ms_per_step"] / results["torch"]["ms_per_step"]["10"]
+    assert targets["real_vs_chunk_pendulum"]["value"] == real["loop_ms_per_step"] / row["vmapped"]["median_ms"]
+    assert targets["grid_s"]["value"] == results["grid"]["total_s"]
+
+
+def test_missing_parts_are_not_measured():
+    targets = benchmark.check_targets({"real": {}, "steps": {}})
+    assert all(t["value"] is None and t["met"] is None and t["note"] == "not measured" for t in targets)

@@ -86,7 +86,7 @@ def _one_loop(mpc, system, dt, rtol, atol, predictor, basis, noise_std, x0, ref,
         target = jax.lax.dynamic_slice_in_dim(padded, k + 1, H)
         scored = (k + 1 + jnp.arange(H) <= num_steps).astype(jnp.float64)  # the horizon shrinks at the end
         u_plan, iterations = plan(mpc, predictor, y, target, u_prev, warm, scored)
-        x_next = systems_lib.interval_step(system, x, u_plan[0], dt * k, dt, rtol=rtol, atol=atol)
+        x_next = systems_lib.interval_step(system, x, u_plan[0], dt, rtol=rtol, atol=atol)
         warm_next = jnp.concatenate([u_plan[1:], u_plan[-1:]])  # the shifted plan
         return (x_next, u_plan[0], warm_next), (x_next, u_plan[0], iterations)
 

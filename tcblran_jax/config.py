@@ -77,6 +77,7 @@ class ModelConfig:
     gamma_fwd: float = _default(LossWeights, "gamma_fwd")
     gamma_tc: float = _default(LossWeights, "gamma_tc")
     gamma_stab: float = _default(LossWeights, "gamma_stab")  # latent stability penalty weight (0: off, the paper)
+    gamma_ed: float = _default(LossWeights, "gamma_ed")  # encode-decode consistency weight (0: off, the paper)
     stab_radius: float = _default(LossWeights, "stab_radius")  # penalise ||A~ + B~ u||_2 above this
     tc_start_epoch: int = 0
     reencode_every: Optional[int] = None  # prediction: decode and re-encode every r steps (None: never, the paper)
@@ -214,6 +215,7 @@ def _validate_model(m: ModelConfig) -> None:
     for g in ("gamma_id", "gamma_fwd", "gamma_tc"):
         _need(getattr(m, g) >= 0, f"model.{g}={getattr(m, g)} must be >= 0")
     _need(m.gamma_stab >= 0 and m.stab_radius > 0, "model.gamma_stab must be >= 0 and model.stab_radius > 0")
+    _need(m.gamma_ed >= 0, f"model.gamma_ed={m.gamma_ed} must be >= 0")
     _need(m.reencode_every is None or m.reencode_every >= 1,
           f"model.reencode_every={m.reencode_every} must be >= 1 or null (never)")
 

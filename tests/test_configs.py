@@ -13,6 +13,7 @@ from tests.conftest import CONF_DIR
 CELLS = [(s, n, m) for s in SYSTEMS for n in NOISES for m in MODELS]
 EXPERIMENTS = {  # conf/experiment/NAME.yaml -> (field, value) it sets
     "stab": ("model.gamma_stab", 1.0),
+    "ed": ("model.gamma_ed", 1.0),
     "steps2400": ("train.steps", 2400),
     "steps9600": ("train.steps", 9600),
     "tc50": ("model.tc_start_epoch", 50),
@@ -81,6 +82,8 @@ def test_the_beyond_steps_name_existing_experiments():
     from experiments import beyond
 
     from tcblran_studies.control_grid import REGIMES
+    from tcblran_studies.protocol import CANDIDATES
 
     named = {a.split("=", 1)[1] for step in beyond.commands() for a in step if a.startswith("+experiment=")}
-    assert named | (set(REGIMES) - {"paper"}) == _group("experiment")  # the control grid's data regime
+    protocol = {a.split("=", 1)[1] for c in CANDIDATES.values() for a in c if a.startswith("+experiment=")}
+    assert named | (set(REGIMES) - {"paper"}) | protocol == _group("experiment")  # the control grid's, the protocol's

@@ -84,6 +84,26 @@ def test_stability_penalty_is_off_by_default_and_added_when_on(params):
     np.testing.assert_allclose(loss_on, loss_off + 2.0 * terms_on["loss/stab"], rtol=1e-6)
 
 
+def test_encode_decode_term_is_off_by_default_and_matches_a_loop_when_on(params):
+    rng = np.random.default_rng(1)
+    batch = Windows(y=jnp.asarray(rng.normal(size=(5, 4, 6)), jnp.float32),
+                    u=jnp.asarray(rng.uniform(-0.1, 0.1, (5, 3, 2)), jnp.float32),
+                    mask=jnp.asarray(rng.uniform(size=(5, 4)) > 0.3).at[:, 1].set(True))
+    w = losses_lib.LossWeights(k_m=3, k_tm=2)
+    base, terms = losses_lib.total_loss(SPEC, params, batch, w)
+    assert "loss/ed" not in terms
+    loss_on, terms_on = losses_lib.total_loss(SPEC, params, batch, dataclasses.replace(w, gamma_ed=0.5))
+    z = np.asarray(model_lib.latent_rollout(SPEC, params, model_lib.encode(SPEC, params, batch.y[:, 0]), batch.u))
+    per_k = []  # a loop over the steps and the windows whose target is in the data
+    for k in range(1, 4):
+        errs = [np.sum((np.asarray(model_lib.encode(SPEC, params, model_lib.decode(SPEC, params, z[j, k]))) - z[j, k]) ** 2)
+                for j in range(5) if batch.mask[j, k]]
+        if errs:
+            per_k.append(np.mean(errs))
+    np.testing.assert_allclose(terms_on["loss/ed"], 0.5 * np.mean(per_k), rtol=1e-5)
+    np.testing.assert_allclose(loss_on, base + 0.5 * terms_on["loss/ed"], rtol=1e-6)
+
+
 def test_training_length_in_steps(compose):
     cfg = compose(["train.steps=10"])
     assert trainer_lib.num_epochs(cfg, steps_per_epoch=4) == 3

@@ -1,0 +1,81 @@
+"""The fidelity protocol's written rule, on made-up scores, and its refusals (no training here)."""
+
+import pytest
+
+from tcblran_studies import protocol
+
+CELLS = ("clean/paper", "20db/paper", "clean/shifted", "20db/shifted")
+
+
+def _scores(**ratios):
+    """Two systems; the base scores 1.0 in every cell, each candidate `ratio x` the base."""
+    return {system: {"tcblran_plus": dict.fromkeys(CELLS, 1.0),
+                     **{_candidate(name): dict(zip(CELLS, r)) for name, r in ratios.items()}}
+            for system in ("pendulum", "duffing")}
+
+
+def _candidate(keyword: str) -> str:
+    """`radius_1_1` -> `radius_1.1` (a keyword cannot hold a dot)."""
+    return "radius_" + keyword.removeprefix("radius_").replace("_", ".") if keyword.startswith("radius_") else keyword
+
+
+def test_the_base_stays_unless_a_candidate_beats_it_by_the_margin():
+    choice = protocol.choose(_scores(ed=(0.99, 0.99, 0.99, 0.99), no_stab=(1.2, 0.8, 1.0, 1.1)))
+    assert choice["global"]["name"] == "tcblran_plus"
+    assert choice["global"]["compared"]["ed"]["gmean_ratio"] == pytest.approx(0.99)
+    assert not choice["global"]["compared"]["ed"]["beats_base"]  # 1 % is inside the 3 % margin
+
+
+def test_the_best_global_candidate_that_beats_the_base_is_chosen_everywhere():
+    choice = protocol.choose(_scores(ed=(0.9, 0.9, 0.9, 1.05), no_stab=(0.8, 0.8, 0.8, 0.8),
+                                     radius_0_9=(0.5, 0.5, 0.5, 0.5)))
+    assert choice["global"]["name"] == "no_stab"
+    assert {p["name"] for p in choice["per_system"].values()} == {"no_stab"}  # the radius needs the base
+    assert choice["per_system"]["pendulum"]["overrides"] == ["model.gamma_stab=0.0"]
+
+
+def test_a_candidate_lower_on_average_but_in_fewer_than_half_of_the_cells_loses():
+    choice = protocol.choose(_scores(ed=(0.2, 1.01, 1.01, 1.01)))
+    assert choice["global"]["compared"]["ed"]["gmean_ratio"] < protocol.MARGIN
+    assert choice["global"]["compared"]["ed"]["lower_share"] == 0.25
+    assert choice["global"]["name"] == "tcblran_plus"
+
+
+def test_the_stability_radius_is_chosen_per_system():
+    scores = _scores(radius_1_1=(0.9, 0.9, 0.9, 0.9))
+    scores["duffing"]["radius_1.1"] = dict.fromkeys(CELLS, 1.1)
+    choice = protocol.choose(scores)
+    assert choice["per_system"]["pendulum"] | {"compared": None} == {
+        "name": "radius_1.1", "overrides": ["model.stab_radius=1.1"], "compared": None}
+    assert choice["per_system"]["duffing"]["name"] == "tcblran_plus"
+
+
+def test_seed_sets_must_be_large_enough_and_disjoint():
+    protocol.check_seeds(range(5), range(5, 10))
+    with pytest.raises(ValueError, match="at least 5"):
+        protocol.check_seeds(range(3), range(5, 10))
+    with pytest.raises(ValueError, match=r"data seeds \[4\] are both"):
+        protocol.check_seeds(range(5), range(4, 9))
+
+
+@pytest.mark.slow
+def test_the_command_chooses_reports_and_resumes(tmp_path, monkeypatch, capsys):
+    from experiments import protocol as command
+
+    tiny = ["+debug=small", "train.epochs=2", "run.log_every=2", "run.checkpoint_every=2"]
+    argv = ["--out", str(tmp_path), "--systems", "pendulum", "--noises", "clean", *tiny]
+    assert command.main(argv) == 0
+    import json
+    result = json.loads((tmp_path / "protocol.json").read_text())
+    assert result["select_seeds"] == [0, 1, 2, 3, 4] and result["report_seeds"] == [5, 6, 7, 8, 9]
+    assert set(result["selection"]["pendulum"]) == set(protocol.CANDIDATES)
+    assert set(result["report"]) == {"pendulum/clean/paper", "pendulum/clean/shifted"}
+    for cell in result["report"].values():
+        assert set(cell["models"]) == {"chosen", "blran", "tcblran"}
+        assert cell["models"]["chosen"]["mean"]["data_seeds"] == 5 and "dmdc" in cell["peers"]
+    shifted = json.loads(next((tmp_path / "report" / "chosen" / "shifted").glob("*_seed5/results.json")).read_text())
+    assert shifted["config"]["system"]["x0"] == [-0.5, 0.3] and shifted["config"]["system"]["u_max"] == 0.1
+    selected = json.loads((tmp_path / "select" / "ed" / "paper" / "pendulum_clean_seed0" / "results.json").read_text())
+    assert selected["data"]["split"] == "validation" and selected["config"]["model"]["gamma_ed"] == 1.0
+    monkeypatch.setattr(protocol.subprocess, "call", lambda *a, **k: pytest.fail("a finished sweep ran again"))
+    assert command.main(argv) == 0  # everything finished: only the report is rewritten

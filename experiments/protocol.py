@@ -19,6 +19,7 @@ import shlex
 import sys
 
 from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
 from tcblran_studies import protocol
 from tcblran_studies.grid import NOISES, SYSTEMS
 
@@ -42,7 +43,7 @@ def main(argv=None) -> int:
     protocol.check_seeds(select, report_seeds)
     unknown = sorted(set(systems) - set(SYSTEMS)) + sorted(set(noises) - set(NOISES))
     if unknown:
-        raise ValueError(f"unknown system or noise {unknown}; choose from {list(SYSTEMS)} and {list(NOISES)}")
+        raise ConfigError(f"unknown system or noise {unknown}; choose from {list(SYSTEMS)} and {list(NOISES)}")
     command = "python -m experiments.protocol " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     candidates = {name: protocol.model_overrides(name, systems) for name in protocol.CANDIDATES}
     protocol.run_sweeps(args.out, "select", candidates, systems, noises, select, "validation", overrides)

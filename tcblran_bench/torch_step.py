@@ -5,7 +5,7 @@ Python given by `--torch-python` so that torch never enters the library's enviro
 
     python tcblran_bench/torch_step.py --seeds 1,10 [--obs-dim 64 --hidden 128 ...]
 
-One step is the SPEC step of docs/method.md §7 on one batch of M windows: encode the first
+One step is the train step of docs/method.md §7 on one batch of M windows: encode the first
 sample, roll the bilinear latent model `z' = A z + sum_i u_i B_i z` over K steps, decode every
 latent, identity + forward + temporal-consistency loss (offset 1, weight `--gamma-tc`), backward,
 per-seed global-norm clipping, AdamW. Prints JSON: the median ms/step for each seed count.

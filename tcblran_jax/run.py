@@ -58,12 +58,17 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
         raise config_lib.ConfigError(str(err)) from None
     if len(s.x0) != system.state_dim:
         raise config_lib.ConfigError(f"system.x0 has {len(s.x0)} entries, system {system.name!r} has {system.state_dim} states")
-    return data_lib.simulated_dataset(
-        system, key=key, dt=s.dt, num_samples=s.num_samples, x0=s.x0, u_max=s.u_max, hold=s.hold,
-        n_train=s.n_train, lift_dim=s.lift_dim, snr_db=cfg.noise.snr_db,
-        per_channel_scaling=d.per_channel_scaling, num_eval=d.num_eval, eval_steps=d.eval_steps,
-        eval_ics=d.eval_ics, split=split or d.split, train_trajectories=d.train_trajectories,
-    )
+    try:
+        return data_lib.simulated_dataset(
+            system, key=key, dt=s.dt, num_samples=s.num_samples, x0=s.x0, u_max=s.u_max, hold=s.hold,
+            n_train=s.n_train, lift_dim=s.lift_dim, snr_db=cfg.noise.snr_db,
+            per_channel_scaling=d.per_channel_scaling, num_eval=d.num_eval, eval_steps=d.eval_steps,
+            eval_ics=d.eval_ics, split=split or d.split, train_trajectories=d.train_trajectories,
+        )
+    except data_lib.DataError:
+        raise
+    except ValueError as err:  # the simulation failed (systems.simulate): the config's system and x0
+        raise config_lib.ConfigError(f"{err} (system={s.name}, system.x0={list(s.x0)})") from None
 
 
 def model_spec(cfg: config_lib.Config, dataset: data_lib.Dataset) -> model_lib.ModelSpec:

@@ -27,6 +27,7 @@ import sys
 import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax.config import ConfigError
 from tcblran_studies import report
 from tcblran_studies.tables import fmt, markdown_table
 
@@ -55,10 +56,10 @@ PROTOCOL = "protocol"  # the report's file stem
 def check_seeds(select, report_seeds) -> None:
     """Refuse too few, repeated or shared data seeds (one line)."""
     if len(set(select)) < 5 or len(set(report_seeds)) < 5:
-        raise ValueError(f"the protocol needs at least 5 selection and 5 report data seeds, got {list(select)} "
+        raise ConfigError(f"the protocol needs at least 5 selection and 5 report data seeds, got {list(select)} "
                          f"and {list(report_seeds)}")
     if set(select) & set(report_seeds):
-        raise ValueError(f"data seeds {sorted(set(select) & set(report_seeds))} are both selection and report seeds")
+        raise ConfigError(f"data seeds {sorted(set(select) & set(report_seeds))} are both selection and report seeds")
 
 
 def run_dir(out: str, stage: str, name: str, regime: str) -> str:
@@ -122,7 +123,7 @@ def selection_scores(runs: dict) -> dict:
     scores: dict = {}
     for (name, system, noise, regime), by_seed in runs.items():
         values = [ensemble_median(r) for r in by_seed.values()]
-        scores.setdefault(system, {}).setdefault(name, {})[f"{noise}/{regime}"] = float(np.median(values))
+        scores.setdefault(system, {}).setdefault(name, {})[f"{noise}/{regime}"] = float(np.median(values))  # inf: undefined
     return scores
 
 
@@ -167,10 +168,16 @@ def report_configs(choice: dict, systems) -> dict:
     return configs
 
 
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
 def _stats(values) -> dict:
+    """Mean, median, min and max over data seeds; an undefined error (a diverged rollout) counts as
+    infinite, so it moves the median by one place and makes the mean undefined (None)."""
     v = np.array([math.inf if x is None else x for x in values], np.float64)
-    return {"mean": float(np.mean(v)), "median": float(np.median(v)), "min": float(np.min(v)), "max": float(np.max(v)),
-            "data_seeds": int(v.size)}
+    return {"mean": _finite(np.mean(v)), "median": _finite(np.median(v)), "min": _finite(np.min(v)),
+            "max": _finite(np.max(v)), "data_seeds": int(v.size), "nonfinite": int(np.sum(~np.isfinite(v)))}
 
 
 def report_table(runs: dict) -> dict:
@@ -193,17 +200,28 @@ def report_table(runs: dict) -> dict:
     return table
 
 
-def wins(table: dict) -> dict:
-    """In how many cells the chosen configuration's ensemble median error (mean over data seeds) is
-    below each other configuration's and each peer's median (mean over data seeds)."""
+def wins(table: dict, stat: str) -> dict:
+    """In how many cells the chosen configuration's ensemble median error is below each other
+    configuration's and each peer's median error, both taken as `stat` ("mean" or "median") over
+    the data seeds; an undefined value (a diverged rollout in the mean) loses."""
+    inf = lambda x: math.inf if x is None else x
     out: dict = {}
     for entry in table.values():
-        ours = entry["models"]["chosen"]["ensemble_median"]["mean"]
-        rivals = {n: m["ensemble_median"]["mean"] for n, m in entry["models"].items() if n != "chosen"}
-        rivals |= {n: p["median"]["mean"] for n, p in entry["peers"].items()}
+        ours = inf(entry["models"]["chosen"]["ensemble_median"][stat])
+        rivals = {n: m["ensemble_median"][stat] for n, m in entry["models"].items() if n != "chosen"}
+        rivals |= {n: p["median"][stat] for n, p in entry["peers"].items()}
         for n, v in rivals.items():
-            out.setdefault(n, [0, 0])[0 if ours < v else 1] += 1
+            out.setdefault(n, [0, 0])[0 if ours < inf(v) else 1] += 1
     return {n: {"wins": w, "losses": l} for n, (w, l) in sorted(out.items())}
+
+
+def _json_safe(obj):
+    """`obj` with every non-finite float as None (JSON has no inf)."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return _finite(obj) if isinstance(obj, float) else obj
 
 
 def selection_text(scores: dict, choice: dict) -> str:
@@ -214,7 +232,7 @@ def selection_text(scores: dict, choice: dict) -> str:
     lines = ["Validation score per cell (median over the selection data seeds of the seed-median ensemble's "
              "median error):", "", markdown_table(["cell", *names], rows), "",
              "Global candidates against the base: " + ("; ".join(
-                 f"{n}: geometric-mean ratio {fmt(c['gmean_ratio'])}, lower in {fmt(100 * c['lower_share'], 0)} % "
+                 f"{n}: geometric-mean ratio {fmt(c['gmean_ratio'])}, lower in {100 * c['lower_share']:.0f} % "
                  f"of {c['cells']} cells{' (beats the base)' if c['beats_base'] else ''}" for n, c in glob.items()) or "none"),
              f"Chosen globally: **{choice['global']['name']}**. Per system: " + ", ".join(
                  f"{s} {p['name']}" for s, p in choice["per_system"].items()) + "."]
@@ -236,13 +254,16 @@ def report_text(table: dict) -> str:
 
 def write(out: str, choice: dict, scores: dict, table: dict, command: str, select, report_seeds) -> str:
     """`out/protocol.json` and `out/protocol.md`; the markdown."""
+    won = {stat: wins(table, stat) for stat in ("mean", "median")} if table else {}
     result = {"command": command, "select_seeds": list(select), "report_seeds": list(report_seeds),
               "regimes": {k: list(v) for k, v in REGIMES.items()}, "margin": MARGIN, "selection": scores,
-              "choice": choice, "report": table, "wins": wins(table) if table else {}}
-    ckpt_lib.write_json_atomic(os.path.join(out, PROTOCOL + ".json"), result)
-    text = "\n\n".join([f"`{command}`", selection_text(scores, choice)] + ([report_text(table), "Wins of the chosen "
-                       "configuration (cells): " + ", ".join(f"{n} {w['wins']}-{w['losses']}" for n, w in result["wins"].items())]
-                       if table else []))
+              "choice": choice, "report": table, "wins": won}
+    ckpt_lib.write_json_atomic(os.path.join(out, PROTOCOL + ".json"), _json_safe(result))
+    parts = [f"`{command}`", selection_text(scores, choice)]
+    if table:
+        parts += [report_text(table)] + [
+            f"Cells where the chosen configuration's ensemble beats each rival ({stat} over data seeds, wins-losses): "
+            + ", ".join(f"{n} {w['wins']}-{w['losses']}" for n, w in won[stat].items()) for stat in won]
+    text = "\n\n".join(parts)
     ckpt_lib.write_atomic(os.path.join(out, PROTOCOL + ".md"), text + "\n")
     return text
-

@@ -114,6 +114,18 @@ def test_simulate_rejects_bad_shapes():
         simulate(system, X0, np.zeros((5, 1)), 0.0)
 
 
+def _blow_up_drift(x, p):
+    del p
+    return jnp.stack([x[1], x[0] ** 3])  # x'' = x^3: escapes to infinity in finite time
+
+
+def test_a_simulation_that_fails_is_refused_in_one_line():
+    system = ControlAffineSystem("blow_up", _blow_up_drift, systems_lib._second_order_input, {}, 2, 1)
+    with pytest.raises(ValueError, match="the blow_up simulation failed") as err:
+        simulate(system, [3.0, 0.0], np.zeros((20, 1)), DT)
+    assert "\n" not in str(err.value)
+
+
 # ------------------------------------------------- a two-input system defined here
 
 

@@ -24,8 +24,12 @@ from tcblran_studies import protocol
 from tcblran_studies.grid import NOISES, SYSTEMS
 
 
-def _ints(text: str) -> tuple[int, ...]:
-    return tuple(int(s) for s in text.split(",") if s.strip())
+def _ints(text: str, flag: str) -> tuple[int, ...]:
+    """A comma list of data seeds; anything else is refused in one line."""
+    try:
+        return tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise ConfigError(f"{flag}={text!r}: a comma list of integer data seeds, e.g. 0,1,2,3,4") from None
 
 
 @refuse_bad_input
@@ -39,7 +43,7 @@ def main(argv=None) -> int:
     parser.add_argument("--stop-after-selection", action="store_true", help="choose, but do not run the report")
     args, overrides = parser.parse_known_args(argv)
     systems, noises = args.systems.split(","), args.noises.split(",")
-    select, report_seeds = _ints(args.select_seeds), _ints(args.report_seeds)
+    select, report_seeds = _ints(args.select_seeds, "--select-seeds"), _ints(args.report_seeds, "--report-seeds")
     protocol.check_seeds(select, report_seeds)
     unknown = sorted(set(systems) - set(SYSTEMS)) + sorted(set(noises) - set(NOISES))
     if unknown:

@@ -79,3 +79,14 @@ def test_the_command_chooses_reports_and_resumes(tmp_path, monkeypatch, capsys):
     assert selected["data"]["split"] == "validation" and selected["config"]["model"]["gamma_ed"] == 1.0
     monkeypatch.setattr(protocol.subprocess, "call", lambda *a, **k: pytest.fail("a finished sweep ran again"))
     assert command.main(argv) == 0  # everything finished: only the report is rewritten
+
+
+def test_the_command_refuses_bad_seeds_and_systems_in_one_line(capsys):
+    from experiments import protocol as command
+
+    for argv, message in ((["--select-seeds", "0,x"], "--select-seeds='0,x'"), (["--report-seeds", "1,2"], "at least 5"),
+                          (["--systems", "pendulum,foo"], "unknown system or noise ['foo']")):
+        with pytest.raises(SystemExit) as exit_:
+            command.main(argv)
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and message in err and err.count("\n") == 1

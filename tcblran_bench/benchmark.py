@@ -127,7 +127,7 @@ def prepare(name: str, cfg: config_lib.Config) -> tuple[Setting, dict]:
 def init_host(setting: Setting, num_seeds: int) -> train_lib.TrainState:
     """The stacked initial states of seeds `0 .. num_seeds-1` as host arrays (`trainer.fresh_state`)."""
     cfg = with_train(setting.cfg, seeds=num_seeds)
-    return jax.tree.map(np.asarray, trainer_lib.fresh_state(cfg, setting.step_cfg))
+    return trainer_lib.fresh_state(cfg, setting.step_cfg)
 
 
 def seed_slice(host_state: train_lib.TrainState, seeds: slice) -> train_lib.TrainState:
@@ -475,13 +475,12 @@ def torch_step(python: str, setting: Setting, seeds: int) -> dict:
              "input-dim": spec.input_dim, "batch": cfg.batch_size, "horizon": cfg.weights.horizon, "lr": cfg.lr,
              "weight-decay": cfg.weight_decay, "grad-clip": cfg.grad_clip, "gamma-tc": cfg.weights.gamma_tc}
     script = os.path.join(os.path.dirname(__file__), "torch_step.py")
-    command = [python, script, f"--seeds=1,{seeds}", *(f"--{k}={v}" for k, v in flags.items())]
-    return json.loads(subprocess.run(command, check=True, capture_output=True, text=True).stdout)
+    return torch_reference(python, script, f"--seeds=1,{seeds}", *(f"--{k}={v}" for k, v in flags.items()))
 
 
-def torch_reference(python: str, script: str) -> dict:
-    """A PyTorch reference script of the same step, run as given (its JSON on stdout)."""
-    return json.loads(subprocess.run([python, script], check=True, capture_output=True, text=True).stdout)
+def torch_reference(python: str, script: str, *args: str) -> dict:
+    """A PyTorch script of the step run in the Python `python` with `args` (its JSON on stdout)."""
+    return json.loads(subprocess.run([python, script, *args], check=True, capture_output=True, text=True).stdout)
 
 
 def measure_grid(overrides) -> dict:

@@ -98,8 +98,9 @@ def device_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows:
 
 
 def fresh_state(cfg: config_lib.Config, step_cfg: train_lib.StepConfig) -> train_lib.TrainState:
+    """The stacked initial states of `train.seeds` seeds, as host arrays (`train.init_seeds`)."""
     init_keys, shuffle_keys = train_lib.seed_keys(cfg.train.seed, cfg.train.seeds)
-    return jax.block_until_ready(train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg))
+    return train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg)
 
 
 def restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like: train_lib.TrainState, out_dir: str):

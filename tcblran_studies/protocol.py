@@ -225,7 +225,7 @@ def _json_safe(obj):
 
 
 def selection_text(scores: dict, choice: dict) -> str:
-    cells = sorted({c for by in scores.values() for name in by.values() for c in name})
+    cells = sorted({c for by in scores.values() for by_cell in by.values() for c in by_cell})
     names = [n for n in CANDIDATES if any(n in by for by in scores.values())]
     rows = [[f"{s}/{c}", *(fmt(scores[s].get(n, {}).get(c)) for n in names)] for s in scores for c in cells]
     glob = choice["global"]["compared"]

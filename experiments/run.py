@@ -20,13 +20,22 @@ from tcblran_studies import plots
 config_lib.register()
 
 
+def concurrent_jobs(launcher) -> int | None:
+    """How many jobs `launcher` runs at once on one machine: joblib's `n_jobs` (-1: one per core), or
+    the cores over the CPUs a Ray task asks for; None for a launcher that runs one job at a time."""
+    if launcher.get("n_jobs"):
+        return experiments.usable_cores() if launcher.n_jobs < 0 else launcher.n_jobs
+    if launcher.get("ray") is not None:
+        return max(1, experiments.usable_cores() // launcher.ray.remote.get("num_cpus", 1))
+    return None
+
+
 def share_cores(cfg: config_lib.Config) -> config_lib.Config:
-    """Under a launcher that runs `n_jobs` jobs at once, a job's seed mesh gets its share of the host
+    """Under a launcher that runs several jobs at once, a job's seed mesh gets its share of the host
     devices (unless `run.devices` says otherwise)."""
-    n_jobs = HydraConfig.get().launcher.get("n_jobs")
-    if cfg.run.devices is not None or not n_jobs:
+    jobs = concurrent_jobs(HydraConfig.get().launcher)
+    if cfg.run.devices is not None or not jobs:
         return cfg
-    jobs = experiments.usable_cores() if n_jobs < 0 else n_jobs
     devices = max(1, jax.local_device_count() // jobs)
     return dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, devices=devices))
 

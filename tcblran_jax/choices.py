@@ -39,3 +39,4 @@ class Logger(enum.StrEnum):
     jsonl = "jsonl"
     csv = "csv"
     tensorboard = "tensorboard"
+    wandb = "wandb"

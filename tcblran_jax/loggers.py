@@ -1,8 +1,8 @@
-"""Experiment tracking: the per-epoch metric rows of each chunk, to CSV or TensorBoard.
+"""Experiment tracking: the per-epoch metric rows of each chunk, to CSV, TensorBoard or W&B.
 
 `metrics.jsonl` is always written (by the trainer); `run.loggers` adds writers. Each row is one
 epoch: `{"epoch", "lr", "<metric>": [one value per seed]}`; writers get the seeds' values and
-their median. TensorBoard needs `tensorboardX` (the `[tracking]` extra).
+their median. TensorBoard needs `tensorboardX`, W&B needs `wandb` (both in the `[tracking]` extra).
 """
 
 from __future__ import annotations
@@ -15,6 +15,9 @@ import statistics
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax.config import ConfigError
+
+CSV_FILE, TENSORBOARD_DIR, WANDB_DIR = "metrics.csv", "tensorboard", "wandb"  # wandb names its own folder
+OUTPUTS = (CSV_FILE, TENSORBOARD_DIR, WANDB_DIR)  # what the writers put in a run folder
 
 
 def _scalars(row: dict) -> dict[str, float]:
@@ -33,7 +36,7 @@ class CSVWriter:
     """`metrics.csv`: one line per epoch, rewritten atomically each chunk (a resume drops later epochs)."""
 
     def __init__(self, out_dir: str, previous_rows: list[dict]):
-        self.path = os.path.join(out_dir, "metrics.csv")
+        self.path = os.path.join(out_dir, CSV_FILE)
         self.rows = list(previous_rows)
 
     def write(self, rows: list[dict]) -> None:
@@ -55,7 +58,7 @@ class TensorBoardWriter:
     def __init__(self, out_dir: str, previous_rows: list[dict]):
         from tensorboardX import SummaryWriter
 
-        self.writer = SummaryWriter(os.path.join(out_dir, "tensorboard"))
+        self.writer = SummaryWriter(os.path.join(out_dir, TENSORBOARD_DIR))
 
     def write(self, rows: list[dict]) -> None:
         for row in rows:
@@ -67,7 +70,35 @@ class TensorBoardWriter:
         self.writer.close()
 
 
-WRITERS = {"csv": CSVWriter, "tensorboard": TensorBoardWriter}
+class WandbWriter:
+    """A Weights & Biases run in offline mode under `wandb/` (`WANDB_DIR`; upload it with `wandb sync`).
+
+    Offline, so a run never waits on a network or needs an account; the run id is the folder's name,
+    so a resumed run's second offline segment syncs into the same W&B run.
+    """
+
+    def __init__(self, out_dir: str, previous_rows: list[dict]):
+        import wandb
+
+        name = os.path.basename(os.path.abspath(out_dir))
+        settings = wandb.Settings(silent=True, console="off", x_disable_stats=True, x_disable_meta=True)
+        self.run = wandb.init(mode="offline", dir=out_dir, project="tcblran-jax", name=name,
+                              id=_wandb_id(name), resume="allow", settings=settings)
+
+    def write(self, rows: list[dict]) -> None:
+        for row in rows:
+            self.run.log(_scalars(row), step=row["epoch"])
+
+    def close(self) -> None:
+        self.run.finish()
+
+
+def _wandb_id(name: str) -> str:
+    """A W&B run id from a folder name (W&B allows letters, digits, `-` and `_`, at most 64)."""
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)[:64]
+
+
+WRITERS = {"csv": CSVWriter, "tensorboard": TensorBoardWriter, "wandb": WandbWriter}
 
 
 def open_writers(names, out_dir: str, previous_rows: list[dict]) -> list:

@@ -23,6 +23,7 @@ from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import files as files_lib
 from tcblran_jax import folder as folder_lib
 from tcblran_jax import loading as loading_lib
+from tcblran_jax import loggers as loggers_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax import systems as systems_lib
@@ -127,8 +128,8 @@ def log_scores(cfg: config_lib.Config, dataset: data_lib.Dataset, results: dict)
         log.info("  peer %-21s mean %.4g median %.4g", name, nan(peer["summary"]["mean"]), nan(peer["summary"]["median"]))
 
 
-PRODUCED = (RESULTS, TIMING, CONFIG, trainer_lib.METRICS, trainer_lib.CHECKPOINTS, ckpt_lib.UNREADABLE, "metrics.csv",
-            "tensorboard")
+PRODUCED = (RESULTS, TIMING, CONFIG, trainer_lib.METRICS, trainer_lib.CHECKPOINTS, ckpt_lib.UNREADABLE,
+            *loggers_lib.OUTPUTS)
 
 
 def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:

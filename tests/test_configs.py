@@ -87,3 +87,31 @@ def test_the_beyond_steps_name_existing_experiments():
     named = {a.split("=", 1)[1] for step in beyond.commands() for a in step if a.startswith("+experiment=")}
     protocol = {a.split("=", 1)[1] for c in CANDIDATES.values() for a in c if a.startswith("+experiment=")}
     assert named | (set(REGIMES) - {"paper"}) | protocol == _group("experiment")  # the control grid's, the protocol's
+
+
+def _launcher(overrides):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        launcher = compose(config_name="config", overrides=overrides, return_hydra_config=True).hydra.launcher
+    GlobalHydra.instance().clear()
+    return launcher
+
+
+@pytest.mark.parametrize("overrides,jobs", [
+    ([], None),
+    (["hydra/launcher=parallel"], 2),
+    (["hydra/launcher=parallel", "hydra.launcher.n_jobs=-1"], 4),
+    (["hydra/launcher=ray_local"], 4),
+    (["hydra/launcher=ray_local", "hydra.launcher.ray.remote.num_cpus=2"], 2),
+])
+def test_a_launcher_config_says_how_many_jobs_share_the_cores(monkeypatch, overrides, jobs):
+    import experiments
+    from experiments.run import concurrent_jobs
+
+    if "ray" in " ".join(overrides):
+        pytest.importorskip("hydra_plugins.hydra_ray_launcher", reason="the [ray] extra is not installed")
+    monkeypatch.setattr(experiments, "usable_cores", lambda: 4)
+    assert concurrent_jobs(_launcher(overrides)) == jobs

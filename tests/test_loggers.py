@@ -1,4 +1,4 @@
-"""Experiment tracking: CSV and TensorBoard writers carry exactly the rows of metrics.jsonl."""
+"""Experiment tracking: CSV, TensorBoard and W&B writers carry exactly the rows of metrics.jsonl."""
 
 import csv
 import json
@@ -15,7 +15,7 @@ from tcblran_jax import run as run_lib
 def logged_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("logged")
     cfg = config_lib.to_config({"train": {"seeds": 2, "epochs": 10}, "model": {"hidden": 16}, "peers": ["dmdc"],
-                                "run": {"log_every": 5, "loggers": ["jsonl", "csv", "tensorboard"]}})
+                                "run": {"log_every": 5, "loggers": ["jsonl", "csv", "tensorboard", "wandb"]}})
     run_lib.train_and_evaluate(cfg, str(out))
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     return out, rows
@@ -56,6 +56,40 @@ def test_tensorboard_events_hold_the_scalars(logged_run):
     for row in rows:
         assert scalars[("loss/seed1", row["epoch"])] == pytest.approx(row["loss"][1], rel=1e-6)
         assert math.isclose(scalars[("lr", row["epoch"])], row["lr"], rel_tol=1e-6)
+
+
+def _wandb_records(path):
+    """The records of a W&B `.wandb` file: LevelDB's log format (a 7-byte file header, 32 KiB blocks,
+    each record a crc32, a uint16 length and a type: 1 whole, 2 first, 3 middle, 4 last)."""
+    data, at, pending = path.read_bytes(), 7, b""
+    while at + 7 <= len(data):
+        room = 32768 - at % 32768
+        if room < 7:  # a block's tail too short for a header is padding
+            at += room
+            continue
+        _, length, kind = struct.unpack("<IHB", data[at:at + 7])
+        pending += data[at + 7:at + 7 + length]
+        at += 7 + length
+        if kind in (1, 4):
+            yield pending
+            pending = b""
+
+
+def test_wandb_offline_run_holds_the_scalars(logged_run):
+    from wandb.proto import wandb_internal_pb2
+
+    out, rows = logged_run
+    (events,) = (out / "wandb").glob("offline-run-*/run-*.wandb")
+    logged = {}
+    for record in _wandb_records(events):
+        entry = wandb_internal_pb2.Record.FromString(record)
+        if entry.WhichOneof("record_type") == "history":
+            items = {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in entry.history.item}
+            logged[entry.history.step.num] = items
+    assert sorted(logged) == [r["epoch"] for r in rows]
+    for row in rows:
+        assert logged[row["epoch"]]["loss/seed0"] == pytest.approx(row["loss"][0], rel=1e-12)
+        assert logged[row["epoch"]]["lr"] == row["lr"]
 
 
 def test_an_unknown_logger_is_refused_at_composition():

@@ -45,3 +45,17 @@ def test_a_preempted_local_submitit_job_is_requeued_and_resumes(tmp_path):
     timings = [json.loads((sweep_dir / f"{j}_pendulum_clean_tcblran" / "timing.json").read_text()) for j in "01"]
     resumed = [t["resumed_at_epoch"] for t in timings if "resumed_at_epoch" in t]
     assert len(resumed) == 1 and 0 < resumed[0] < 3000, timings
+
+
+def test_a_sweep_runs_through_the_ray_launcher_on_a_local_cluster(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_ray_launcher", reason="the [ray] extra is not installed")
+    sweep_dir = tmp_path / "sweep"
+    env = dict(os.environ, PYTHONPATH=REPO)
+    out = subprocess.run([sys.executable, "-m", "experiments.run", "-m", *SMALL, "train.seed=0,1",
+                          "hydra/launcher=ray_local", f"hydra.sweep.dir={sweep_dir}"],
+                         cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
+    for job in ("0", "1"):
+        folder = sweep_dir / f"{job}_pendulum_clean_tcblran"
+        assert json.loads((folder / "results.json").read_text())["config"]["train"]["seed"] == int(job)
+        assert json.loads((folder / "timing.json").read_text())["devices"] == 1  # 2 jobs at once share 2 cores

@@ -41,6 +41,7 @@ class ControlSettings:
     iterations: int = _MPC["iterations"]
     solver: Solver = _MPC["solver"]
     qp_iterations: int = _MPC["qp_iterations"]
+    disturbance_gain: float = _MPC["disturbance_gain"]  # offset-free MPC (0: off; 1: DMC's bias update)
     snr_db: Optional[float] = None  # measurement noise of the plant; None: clean
     num_ics: Optional[int] = None  # the first N test initial states (None: all 30)
     steps: Optional[int] = None  # control steps (None: the test trajectories' length)

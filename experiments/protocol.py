@@ -56,6 +56,7 @@ def main(argv=None) -> int:
     table = {}
     if not args.stop_after_selection:
         configs = protocol.report_configs(choice, systems)
+        protocol.record_choice(args.out, configs["chosen"])
         protocol.run_sweeps(args.out, "report", configs, systems, noises, report_seeds, "test", overrides)
         table = protocol.report_table(protocol.read_stage(args.out, "report"))
     print(protocol.write(args.out, choice, scores, table, command, select, report_seeds))

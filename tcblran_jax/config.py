@@ -96,6 +96,7 @@ class TrainConfig:
     decay_epochs: list[int] = field(default_factory=lambda: [30, 100, 200, 400])
     weight_decay: float = 0.1
     grad_clip: float = 0.05
+    ema_decay: float = 0.0  # evaluate a moving average of the parameters with this decay per step (0: off, the paper)
 
 
 @dataclasses.dataclass
@@ -228,6 +229,7 @@ def _validate_train(t: TrainConfig) -> None:
     _need(t.lr_decay > 0, f"train.lr_decay={t.lr_decay} must be > 0")
     _need(t.weight_decay >= 0, f"train.weight_decay={t.weight_decay} must be >= 0")
     _need(t.grad_clip > 0, f"train.grad_clip={t.grad_clip} must be > 0")
+    _need(0 <= t.ema_decay < 1, f"train.ema_decay={t.ema_decay} must be in [0, 1)")
     _need(t.batch_size >= 1, f"train.batch_size={t.batch_size} must be >= 1")
     _need(list(t.decay_epochs) == sorted(set(t.decay_epochs)),
           f"train.decay_epochs={list(t.decay_epochs)} must be strictly increasing")

@@ -113,7 +113,8 @@ def data_record(dataset: data_lib.Dataset) -> dict:
 
 def evaluation(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train_lib.TrainState) -> dict:
     """The learned model's scores on the evaluation set, with the configured headline."""
-    out = eval_lib.evaluate(spec, state.params, dataset, state.diverged, reencode_every=cfg.model.reencode_every)
+    out = eval_lib.evaluate(spec, train_lib.model_params(state), dataset, state.diverged,
+                            reencode_every=cfg.model.reencode_every)
     if cfg.model.ensemble != Ensemble.none:  # the configured headline: one ensemble prediction per IC
         out["headline"] = out["ensemble"][cfg.model.ensemble.value]["summary"]
     return out

@@ -17,6 +17,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, PartitionSpec
 
+from tcblran_jax import averaging
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax.windows import Windows
@@ -46,6 +47,7 @@ class StepConfig:
     decay_epochs: tuple[int, ...]
     weight_decay: float
     grad_clip: float
+    ema_decay: float = 0.0  # static: 0 keeps no parameter average at all
 
     def learning_rate(self, epoch: int) -> float:
         """The learning rate during `epoch` (host side, for the metrics)."""
@@ -53,7 +55,8 @@ class StepConfig:
 
     @property
     def optimizer(self) -> optax.GradientTransformation:
-        """Global-norm clipping, then AdamW under the piecewise-constant schedule (in steps).
+        """Global-norm clipping, then AdamW under the piecewise-constant schedule (in steps), then
+        the parameters' moving average where `ema_decay > 0`.
 
         The learning rate, decay factor, weight decay and clip norm may be traced values (see
         `hyperparameters`); the decay steps are static.
@@ -68,9 +71,11 @@ class StepConfig:
                 v = v * indicator + (1 - indicator) * decay * v
             return v
 
+        average = [averaging.parameter_average(self.ema_decay)] if self.ema_decay > 0 else []
         return optax.chain(
             optax.clip_by_global_norm(self.grad_clip),
             optax.adamw(schedule, weight_decay=self.weight_decay),
+            *average,
         )
 
 
@@ -106,6 +111,12 @@ def seed_keys(root_seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
     init = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(root, 0), s))(idx)
     shuffle = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(root, 1), s))(idx)
     return init, shuffle
+
+
+def model_params(state: TrainState) -> model_lib.Params:
+    """The parameters a run evaluates and saves: their moving average where one is kept, else the last step's."""
+    average = averaging.averaged(state.opt_state)
+    return state.params if average is None else average
 
 
 def _all_finite(tree) -> jax.Array:

@@ -219,7 +219,7 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
         if epoch % cfg.run.checkpoint_every == 0 or epoch == plan.epochs:
             with clock.phase("checkpoint"):
                 meta = {"epoch": epoch, "fingerprint": plan.fingerprint, "config": plan.recorded_config}
-                ckpts.save(epoch, state._asdict(), meta | clock.trained(), params=state.params)
+                ckpts.save(epoch, state._asdict(), meta | clock.trained(), params=train_lib.model_params(state))
         log_chunk(epoch, plan, metrics, state, n, chunk_s)
     for writer in writers:
         writer.close()

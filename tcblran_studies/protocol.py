@@ -42,6 +42,9 @@ GLOBAL = {  # candidate -> overrides on model=tcblran_plus; compete over every c
     BASE: (),
     "no_stab": ("model.gamma_stab=0.0",),  # tcBLRAN with the seed-median ensemble
     "ed": ("+experiment=ed",),  # encode-decode consistency on the rollout latents (model.gamma_ed=1)
+    # added after the first selection and report (docs/fidelity.md §6), under the same rule:
+    "ema": ("+experiment=ema",),  # evaluate a moving average of the parameters (train.ema_decay=0.99)
+    "steps2400": ("+experiment=steps2400",),  # 4x longer training (2400 optimiser steps; VdP: 1x)
 }
 PER_SYSTEM = {  # compete per system, against the base
     "radius_0.9": ("model.stab_radius=0.9",),
@@ -51,6 +54,7 @@ CANDIDATES = GLOBAL | PER_SYSTEM
 REPORTED = {"blran": ("model=blran",), "tcblran": ("model=tcblran",)}  # beside the chosen configuration
 MARGIN = 0.97  # a candidate must lower the geometric-mean score by more than 3 %
 PROTOCOL = "protocol"  # the report's file stem
+CHOICE = "choice.json"  # beside the chosen configuration's report runs: what they were trained with
 
 
 def check_seeds(select, report_seeds) -> None:
@@ -166,6 +170,23 @@ def report_configs(choice: dict, systems) -> dict:
     configs = {name: {s: overrides for s in systems} for name, overrides in REPORTED.items()}
     configs["chosen"] = {s: ("model=tcblran_plus", *choice["per_system"][s]["overrides"]) for s in systems}
     return configs
+
+
+def record_choice(out: str, chosen: dict) -> None:
+    """Write the chosen configuration (`{system: overrides}`) beside its report runs, or refuse one
+    that differs from what those runs were trained with: a resumed report never mixes two choices."""
+    folder = os.path.join(out, "report", "chosen")
+    path = os.path.join(folder, CHOICE)
+    want = {system: list(overrides) for system, overrides in chosen.items()}
+    if os.path.exists(path):
+        have = ckpt_lib.read_json(path)
+        changed = sorted(s for s in want if s in have and have[s] != want[s])
+        if changed:
+            raise ConfigError(f"{path} records another chosen configuration for {changed}; move {folder} away to "
+                              "report the new choice")
+        want = have | want
+    os.makedirs(folder, exist_ok=True)
+    ckpt_lib.write_json_atomic(path, want)
 
 
 def _finite(x: float) -> float | None:

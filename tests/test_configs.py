@@ -14,6 +14,7 @@ CELLS = [(s, n, m) for s in SYSTEMS for n in NOISES for m in MODELS]
 EXPERIMENTS = {  # conf/experiment/NAME.yaml -> (field, value) it sets
     "stab": ("model.gamma_stab", 1.0),
     "ed": ("model.gamma_ed", 1.0),
+    "ema": ("train.ema_decay", 0.99),
     "steps2400": ("train.steps", 2400),
     "steps9600": ("train.steps", 9600),
     "tc50": ("model.tc_start_epoch", 50),

@@ -51,6 +51,30 @@ def test_oracle_tracks_the_reference_to_near_zero_error(pendulum):
     assert np.all(error < 0.02 * free) and np.all(error < 1e-3)
 
 
+def _biased_states(static, p, y, u):
+    """The wrapped predictor's states, off by the constant `p["bias"]` in every state."""
+    forward, inner = static
+    return forward(inner, p, y, u) + p["bias"][None]
+
+
+@pytest.mark.parametrize("gain", [1.0, 0.5])
+def test_offset_free_mpc_removes_a_constant_model_bias(pendulum, gain):
+    """A model off by a constant leaves plain MPC that offset from the reference; the offset-free
+    estimate learns the constant (exactly, one step after the first, with gain 1) and tracks like the oracle."""
+    system, Q, x = pendulum
+    plant = control.Plant(system, Q, DT)
+    oracle = control.oracle_predictor(system, Q, DT)
+    biased = dataclasses.replace(oracle, forward=_biased_states, static=(oracle.forward, oracle.static),
+                                 params=oracle.params | {"bias": jnp.array([0.05, -0.03])})
+    errors = {}
+    for name, predictor, g in (("oracle", oracle, 0.0), ("plain", biased, 0.0), ("offset_free", biased, gain)):
+        mpc = MPC(horizon=8, effort_weight=0.0, rate_weight=0.0, disturbance_gain=g)
+        loop = control.closed_loop(mpc, predictor, plant, x[:, 0], x)
+        errors[name] = np.abs(loop.x[:, 15:] - x[:, 15:]).max()  # once the estimate has settled
+    assert errors["plain"] > 0.02
+    assert errors["offset_free"] < 0.1 * errors["plain"] and errors["offset_free"] < 5 * errors["oracle"] + 1e-3
+
+
 def _linear_predictor(A, B):
     """x+ = A x + B u as a DMDc peer with the identity lift (linear in the inputs)."""
     d = A.shape[0]
@@ -165,6 +189,7 @@ def test_bad_loops_are_refused_in_one_line(pendulum, change, message):
     ("u_max", -1.0, "control.u_max=-1.0"),
     ("effort_weight", float("nan"), "control.effort_weight=nan"),
     ("solver", "newton", "control.solver='newton'"),
+    ("disturbance_gain", 1.5, "control.disturbance_gain=1.5 must be in"),
 ])
 def test_bad_controller_settings_are_refused(field, value, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(")):

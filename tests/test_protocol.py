@@ -1,5 +1,7 @@
 """The fidelity protocol's written rule, on made-up scores, and its refusals (no training here)."""
 
+import json
+
 import pytest
 
 from tcblran_studies import protocol
@@ -58,14 +60,22 @@ def test_seed_sets_must_be_large_enough_and_disjoint():
         protocol.check_seeds(range(5), range(4, 9))
 
 
+def test_a_report_never_mixes_two_chosen_configurations(tmp_path):
+    protocol.record_choice(str(tmp_path), {"pendulum": ("model=tcblran_plus",)})
+    protocol.record_choice(str(tmp_path), {"pendulum": ("model=tcblran_plus",), "duffing": ("model=tcblran_plus",)})
+    with pytest.raises(ValueError, match=r"another chosen configuration for \['pendulum'\]; move .*chosen away"):
+        protocol.record_choice(str(tmp_path), {"pendulum": ("model=tcblran_plus", "+experiment=ema")})
+    recorded = json.loads((tmp_path / "report" / "chosen" / protocol.CHOICE).read_text())
+    assert recorded == {"pendulum": ["model=tcblran_plus"], "duffing": ["model=tcblran_plus"]}
+
+
 @pytest.mark.slow
 def test_the_command_chooses_reports_and_resumes(tmp_path, monkeypatch, capsys):
     from experiments import protocol as command
 
-    tiny = ["+debug=small", "train.epochs=2", "run.log_every=2", "run.checkpoint_every=2"]
+    tiny = ["+debug=small", "train.epochs=2", "train.steps=null", "run.log_every=2", "run.checkpoint_every=2"]
     argv = ["--out", str(tmp_path), "--systems", "pendulum", "--noises", "clean", *tiny]
     assert command.main(argv) == 0
-    import json
     result = json.loads((tmp_path / "protocol.json").read_text())
     assert result["select_seeds"] == [0, 1, 2, 3, 4] and result["report_seeds"] == [5, 6, 7, 8, 9]
     assert set(result["selection"]["pendulum"]) == set(protocol.CANDIDATES)
@@ -79,6 +89,7 @@ def test_the_command_chooses_reports_and_resumes(tmp_path, monkeypatch, capsys):
     assert selected["data"]["split"] == "validation" and selected["config"]["model"]["gamma_ed"] == 1.0
     monkeypatch.setattr(protocol.subprocess, "call", lambda *a, **k: pytest.fail("a finished sweep ran again"))
     assert command.main(argv) == 0  # everything finished: only the report is rewritten
+    assert json.loads((tmp_path / "report" / "chosen" / protocol.CHOICE).read_text())["pendulum"][0] == "model=tcblran_plus"
 
 
 def test_the_command_refuses_bad_seeds_and_systems_in_one_line(capsys):

@@ -11,6 +11,7 @@ import numpy as np
 import optax
 import pytest
 
+from tcblran_jax import averaging
 from tcblran_jax import windows as windows_lib
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import config as config_lib
@@ -283,6 +284,40 @@ def test_gradient_is_clipped_by_global_norm():
         outs.append(np.asarray(u2["w"]))
     np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6)
     assert np.max(np.abs(outs[0] - outs[2])) > 1e-4
+
+
+def test_parameter_average_is_a_moving_average_of_the_steps_parameters():
+    """The chain with the average gives the same updates as without it, and its average is the
+    NumPy moving average of the parameters after each step, from the initial ones."""
+    decay = 0.8
+    cfg = _step_config(decay_epochs=(), ema_decay=decay)
+    plain, averaged = _step_config(decay_epochs=()).optimizer, cfg.optimizer
+    params = {"w": jnp.array([1.0, -2.0, 0.5])}
+    state_plain, state_avg = plain.init(params), averaged.init(params)
+    expected, p_plain, p_avg = np.asarray(params["w"], np.float64), params, params
+    for k in range(6):
+        grads = {"w": jnp.sin(p_plain["w"] * (k + 1))}
+        u_plain, state_plain = plain.update(grads, state_plain, p_plain)
+        u_avg, state_avg = averaged.update(grads, state_avg, p_avg)
+        np.testing.assert_array_equal(np.asarray(u_avg["w"]), np.asarray(u_plain["w"]))
+        p_plain, p_avg = optax.apply_updates(p_plain, u_plain), optax.apply_updates(p_avg, u_avg)
+        expected = decay * expected + (1 - decay) * np.asarray(p_plain["w"], np.float64)
+    np.testing.assert_allclose(np.asarray(averaging.averaged(state_avg)["w"]), expected, rtol=1e-6)
+    assert averaging.averaged(state_plain) is None
+
+
+def test_a_run_with_an_average_evaluates_the_average(state3):
+    """Training is unchanged by keeping the average; `model_params` is the average (not the last step)."""
+    cfg = dataclasses.replace(CFG, ema_decay=0.5)
+    init_keys, shuffle_keys = train_lib.seed_keys(0, 3)
+    start = train_lib.init_seeds(init_keys, shuffle_keys, cfg=cfg)
+    out, _ = train_lib.run_epochs_seeds(start, WINDOWS, jnp.int32(0), cfg=cfg, num_epochs=2)
+    ref, _ = train_lib.run_epochs_seeds(_copy(state3), WINDOWS, jnp.int32(0), cfg=CFG, num_epochs=2)
+    np.testing.assert_array_equal(np.asarray(out.params["A"]), np.asarray(ref.params["A"]))
+    model = np.asarray(train_lib.model_params(out)["A"])
+    np.testing.assert_array_equal(model, np.asarray(averaging.averaged(out.opt_state)["A"]))
+    assert np.max(np.abs(model - np.asarray(out.params["A"]))) > 1e-5
+    assert train_lib.model_params(ref) is ref.params
 
 
 # ------------------------------------------------- divergence containment

@@ -80,19 +80,45 @@ def _one_loop(mpc, system, dt, rtol, atol, predictor, basis, noise_std, x0, ref,
     padded = jnp.concatenate([ref, jnp.repeat(ref[-1:], H, axis=0)])  # past the end: not scored
 
     def control_step(carry, k):
-        x, u_prev, warm = carry
+        x, u_prev, warm, estimate = carry
         noise = noise_std * jax.random.normal(jax.random.fold_in(key, k), (basis.shape[0],), jnp.float64)
         y = x @ basis.T + noise
         target = jax.lax.dynamic_slice_in_dim(padded, k + 1, H)
         scored = (k + 1 + jnp.arange(H) <= num_steps).astype(jnp.float64)  # the horizon shrinks at the end
+        if mpc.disturbance_gain:
+            estimate = estimate.update(mpc.disturbance_gain, y @ basis, k > 0)
+            target = target - estimate.disturbance[None]  # the same as adding it to every predicted state
         u_plan, iterations = plan(mpc, predictor, y, target, u_prev, warm, scored)
+        if mpc.disturbance_gain:
+            estimate = estimate.predict(predictor, y, u_plan[:1])
         x_next = systems_lib.interval_step(system, x, u_plan[0], dt, rtol=rtol, atol=atol)
         warm_next = jnp.concatenate([u_plan[1:], u_plan[-1:]])  # the shifted plan
-        return (x_next, u_plan[0], warm_next), (x_next, u_plan[0], iterations)
+        return (x_next, u_plan[0], warm_next, estimate), (x_next, u_plan[0], iterations)
 
-    start = (x0, jnp.zeros((m,), jnp.float64), jnp.zeros((H, m), jnp.float64))
+    d = x0.shape[0]
+    start = (x0, jnp.zeros((m,), jnp.float64), jnp.zeros((H, m), jnp.float64),
+             Disturbance(jnp.zeros((d,), jnp.float64), jnp.zeros((d,), jnp.float64)))
     _, (xs, us, iterations) = jax.lax.scan(control_step, start, jnp.arange(num_steps))
     return jnp.concatenate([x0[None], xs]), us, iterations
+
+
+class Disturbance(NamedTuple):
+    """Offset-free MPC's estimate (the constant output disturbance of Muske and Badgwell, 2002):
+    `disturbance (d,)` is added to every predicted state; `predicted (d,)` is the state the last
+    plan predicted for now, disturbance included."""
+
+    disturbance: jax.Array
+    predicted: jax.Array
+
+    def update(self, gain: float, measured, has_prediction) -> "Disturbance":
+        """Move the disturbance by `gain` times the one-step prediction error (none at the first step)."""
+        error = jnp.where(has_prediction, measured - self.predicted, 0.0)
+        return self._replace(disturbance=self.disturbance + gain * error)
+
+    def predict(self, predictor: Predictor, y, u_first) -> "Disturbance":
+        """The next state predicted under the input about to be applied."""
+        nxt = predictor.states(y, u_first)[1].astype(self.disturbance.dtype)
+        return self._replace(predicted=nxt + self.disturbance)
 
 
 def check_loop(predictor: Predictor, plant: Plant, x0, reference):

@@ -39,6 +39,7 @@ class MPC:
     iterations: int = 3  # Gauss-Newton (sqp) or Levenberg-Marquardt (lm) steps per control interval
     solver: Solver = Solver.sqp
     qp_iterations: int = 30  # interior-point iterations per QP (sqp)
+    disturbance_gain: float = 0.0  # offset-free MPC: weight of each one-step prediction error (0: off)
 
     def __post_init__(self):
         def need(ok: bool, what: str):
@@ -51,6 +52,8 @@ class MPC:
             value = getattr(self, name)
             need(math.isfinite(value) and value >= 0, f"control.{name}={value!r} must be finite and >= 0")
         need(isinstance(self.iterations, int) and self.iterations >= 1, f"control.iterations={self.iterations!r} must be an int >= 1")
+        need(math.isfinite(self.disturbance_gain) and 0 <= self.disturbance_gain <= 1,
+             f"control.disturbance_gain={self.disturbance_gain!r} must be in [0, 1]")
         need(self.solver in tuple(Solver), f"control.solver={self.solver!r}; allowed: {[s.value for s in Solver]}")
         object.__setattr__(self, "solver", Solver(self.solver))
 

@@ -9,12 +9,16 @@ from __future__ import annotations
 
 import dataclasses
 
+import time
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tcblran_bench.instruments import machine_info
 from tcblran_jax import control as control_lib
 from tcblran_jax.control import MPC, Solver
+from tcblran_jax.control import mpc as mpc_lib
 from tcblran_studies import control as study_lib
 
 def _named(problem: study_lib.Problem, model_name: str) -> dict:
@@ -38,8 +42,11 @@ def measure(run_dir: str, *, steps: int = 60, solves: int = 200, seeds: int = 3)
             free = control_lib.free_response(problem.plant, problem.x0, steps)
             free_error, _ = control_lib.task_errors(task, free, problem.reference)
             for name, predictor in _named(problem, model_name).items():
-                rows.append(_row(setting, problem, name, predictor, free_error, solves) | {"solver": str(solver),
-                                                                                           "task": str(task)})
+                row = _row(setting, problem, name, predictor, free_error, solves) | {"solver": str(solver),
+                                                                                     "task": str(task)}
+                if solver == Solver.sqp:
+                    row["parts_ms"] = solve_parts(setting.mpc, problem, predictor)
+                rows.append(row)
     return {"machine": machine_info(), "backend": jax.default_backend(), "devices": len(jax.local_devices()),
             "run_dir": run_dir, "steps": steps, "rows": rows}
 
@@ -54,11 +61,44 @@ def _row(setting, problem, name, predictor, free_error, solves: int) -> dict:
             "relative_to_none_median": scores["relative_to_none"]["median"], "solve_ms": scores["solve_ms"]}
 
 
+def solve_parts(mpc: MPC, problem: study_lib.Problem, predictor, repeats: int = 200) -> dict:
+    """Median ms of the pieces of one `sqp` iteration (one model, the first state, the zero plan):
+    the residuals' Jacobian, the box QP, and one residual evaluation (each iteration checks its
+    step with one). A solve is `mpc.iterations` of these, fused into one program."""
+    if predictor.members is not None:
+        predictor = predictor.member(0)
+    H, m = mpc.horizon, predictor.input_dim
+    with jax.enable_x64(True):
+        y = jnp.asarray(problem.x0[0] @ problem.plant.state_basis.T)
+        target, scored = jnp.asarray(problem.reference[0, 1:H + 1]), jnp.ones(H)
+        u, u_prev = jnp.zeros(H * m), jnp.zeros(m)
+
+        def residual(p, v):
+            return mpc_lib.residuals(mpc, p, y, target, scored, u_prev, v.reshape(H, m))
+
+        jacobian = jax.jit(lambda p, v: jax.jacfwd(lambda w: residual(p, w))(v))
+        qp = jax.jit(lambda jac, r, v: mpc_lib.gauss_newton_step(mpc, jac, r, v))
+        jac, r = jacobian(predictor, u), residual(predictor, u)
+        pieces = {"jacobian": (jacobian, predictor, u), "qp": (qp, jac, r, u), "residual": (jax.jit(residual), predictor, u)}
+        return {name: _median_ms(f, args, repeats) for name, (f, *args) in pieces.items()}
+
+
+def _median_ms(f, args, repeats: int) -> float:
+    jax.block_until_ready(f(*args))  # compile
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times))
+
+
 def table(results: dict) -> str:
     from tcblran_studies.tables import markdown_table
 
     header = ["solver", "task", "controller", "loops", "solve ms median", "solve ms p95", "solves/s in the loop",
-              "error vs none (median)"]
+              "error vs none (median)", "ms: Jacobian / QP / residual"]
+    parts = lambda r: " / ".join(f"{r['parts_ms'][k]:.2f}" for k in ("jacobian", "qp", "residual")) if "parts_ms" in r else ""  # noqa: E731
     rows = [[r["solver"], r["task"], r["controller"], r["loops"], r["solve_ms"]["median"], r["solve_ms"]["p95"],
-             r["solves_per_s"], r["relative_to_none_median"]] for r in results["rows"]]
+             r["solves_per_s"], r["relative_to_none_median"], parts(r)] for r in results["rows"]]
     return markdown_table(header, rows)

@@ -80,28 +80,33 @@ def plan(mpc: MPC, predictor, y, target, u_prev, u_warm, scored=None):
 
 
 def _sqp(mpc: MPC, residual, u0):
-    n = u0.size
-    box = jnp.concatenate([jnp.eye(n), -jnp.eye(n)])
-    no_equality = (jnp.zeros((0, n)), jnp.zeros((0,)))
-
     def step(carry, _):
         u, count = carry
         jac, r = jax.jacfwd(lambda v: (residual(v),) * 2, has_aux=True)(u)
-        jac, r = jac.astype(u.dtype), r.astype(u.dtype)
-        gauss_newton = jac.T @ jac
-        # qpax's tolerances are absolute: scale the QP to a unit mean curvature (the minimiser is the
-        # same), with a relative damping that keeps it strictly convex
-        scale = 1.0 / (jnp.trace(gauss_newton) / n + 1e-30)
-        h = jnp.concatenate([mpc.u_max - u, mpc.u_max + u])
-        with jax.numpy_rank_promotion("allow"):  # qpax relies on NumPy's implicit rank promotion
-            d, *_, iters = qpax.solve_qp(scale * gauss_newton + 1e-9 * jnp.eye(n), scale * (jac.T @ r), *no_equality,
-                                         box, h, max_iter=mpc.qp_iterations, solver_tol=1e-7)
+        d, iters = gauss_newton_step(mpc, jac.astype(u.dtype), r.astype(u.dtype), u)
         candidate = jnp.clip(u + d, -mpc.u_max, mpc.u_max)
         better = jnp.sum(jnp.square(residual(candidate))) <= jnp.sum(jnp.square(r))
         return (jnp.where(better, candidate, u), count + iters), None
 
     (u, count), _ = jax.lax.scan(step, (u0, jnp.zeros((), jnp.int32)), None, length=mpc.iterations)
     return u, count
+
+
+def gauss_newton_step(mpc: MPC, jac, r, u):
+    """The step `d` from `u` that minimises `||r + jac d||^2` inside the box (qpax's interior
+    point), with its iteration count."""
+    n = u.size
+    gauss_newton = jac.T @ jac
+    # qpax's tolerances are absolute: scale the QP to a unit mean curvature (the minimiser is the
+    # same), with a relative damping that keeps it strictly convex
+    scale = 1.0 / (jnp.trace(gauss_newton) / n + 1e-30)
+    box = jnp.concatenate([jnp.eye(n), -jnp.eye(n)])
+    h = jnp.concatenate([mpc.u_max - u, mpc.u_max + u])
+    with jax.numpy_rank_promotion("allow"):  # qpax relies on NumPy's implicit rank promotion
+        d, *_, iters = qpax.solve_qp(scale * gauss_newton + 1e-9 * jnp.eye(n), scale * (jac.T @ r),
+                                     jnp.zeros((0, n)), jnp.zeros((0,)), box, h,
+                                     max_iter=mpc.qp_iterations, solver_tol=1e-7)
+    return d, iters
 
 
 def _lm(mpc: MPC, residual, u0):

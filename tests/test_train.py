@@ -306,8 +306,9 @@ def test_parameter_average_is_a_moving_average_of_the_steps_parameters():
     assert averaging.averaged(state_plain) is None
 
 
-def test_a_run_with_an_average_evaluates_the_average(state3):
-    """Training is unchanged by keeping the average; `model_params` is the average (not the last step)."""
+def test_training_keeps_the_average_beside_unchanged_parameters(state3):
+    """Keeping the average leaves training's parameters bit-identical; `model_params` (what a run
+    evaluates and saves) is the average, which differs from the last step's parameters."""
     cfg = dataclasses.replace(CFG, ema_decay=0.5)
     init_keys, shuffle_keys = train_lib.seed_keys(0, 3)
     start = train_lib.init_seeds(init_keys, shuffle_keys, cfg=cfg)

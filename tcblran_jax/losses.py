@@ -72,17 +72,6 @@ def consistency_loss(z, mask, k_tm: int):
     return 0.5 * _safe_mean(jnp.sum(l_q), jnp.sum(has_terms))
 
 
-def encode_decode_loss(z_re, z, mask, k_m: int):
-    """`1/2 mean ||encode(decode(z_k)) - z_k||^2` over the rollout latents `k = 1..k_m` (as
-    `forward_loss`: a mean per step over unmasked windows, then over the steps); `z_re` holds
-    `encode(decode(z))` for `z (M, K+1, N_l)`."""
-    err = jnp.sum(jnp.square(z_re[:, 1 : k_m + 1] - z[:, 1 : k_m + 1]), axis=-1)
-    w = mask[:, 1 : k_m + 1].astype(err.dtype)
-    count = jnp.sum(w, axis=0)
-    per_k = _safe_mean(jnp.sum(err * w, axis=0), count)
-    return 0.5 * _safe_mean(jnp.sum(per_k), jnp.sum(count > 0))
-
-
 def stability_penalty(params, u_bound: float, radius: float):
     """`sum_u relu(||A~ + sum_i B~_i u_i||_2 - radius)^2` over u = 0 and the corners of the input box."""
     m = params["B"].shape[0]
@@ -131,6 +120,8 @@ def total_loss(spec: model_lib.ModelSpec, params, batch: Windows, weights: LossW
         loss = loss + weights.gamma_stab * terms["loss/stab"]
     if weights.gamma_ed > 0:  # static, as gamma_stab: an encoder that inverts the decoder on the rollout
         z_re = model_lib.encode(spec, params, y_hat)
-        terms["loss/ed"] = encode_decode_loss(z_re, z[:, : weights.k_m + 1], mask, weights.k_m)
+        # `forward_loss`'s masked mean over the rollout steps k = 1..k_m, on latents:
+        # 1/2 mean ||encode(decode(z_k)) - z_k||^2
+        terms["loss/ed"] = forward_loss(z_re, z[:, : weights.k_m + 1], mask, weights.k_m)
         loss = loss + weights.gamma_ed * terms["loss/ed"]
     return loss, terms

@@ -85,11 +85,12 @@ def _holder(out_dir: str) -> str:
     return f"host {owner['host']}, pid {owner['pid']}" if {"host", "pid"} <= set(owner) else "holder unknown"
 
 
-def claim(out_dir: str, fingerprint: str, *, results: str, produced: tuple[str, ...], overwrite: bool) -> None:
+def claim(out_dir: str, is_this_run, *, results: str, produced: tuple[str, ...], overwrite: bool) -> None:
     """Make `out_dir` this run's: `overwrite` clears what an earlier run `produced` there; otherwise
-    a finished run (its `results` file) of another config, or an unreadable one, is refused.
+    a finished run (its `results` file) that `is_this_run(record)` rejects, or an unreadable one, is
+    refused.
 
-    A rerun of the same config (same fingerprint) only re-evaluates the finished run.
+    A rerun of the same config only re-evaluates the finished run.
     """
     if overwrite:
         for name in produced:
@@ -104,8 +105,8 @@ def claim(out_dir: str, fingerprint: str, *, results: str, produced: tuple[str, 
         return
     try:
         with open(path) as f:
-            recorded = json.load(f)["fingerprint"]
+            same = is_this_run(json.load(f))
     except (OSError, ValueError, KeyError, TypeError):
         raise ConfigError(f"{path} is unreadable; pass run.overwrite=true to replace the run") from None
-    if recorded != fingerprint:
+    if not same:
         raise ConfigError(f"{out_dir} holds a finished run of another config; pass run.overwrite=true to replace it")

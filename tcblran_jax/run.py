@@ -100,8 +100,31 @@ def data_digest(cfg: config_lib.Config) -> str | None:
 
 def fingerprint(cfg: config_lib.Config, digest: str | None = None) -> str:
     """A hash of what the numbers depend on: the recorded config (not `run`) and the data file's digest."""
-    text = json.dumps(config_lib.recorded(cfg), sort_keys=True) + ("" if digest is None else digest)
+    return _hash(config_lib.recorded(cfg), digest)
+
+
+def _hash(recorded: dict, digest: str | None) -> str:
+    text = json.dumps(recorded, sort_keys=True) + ("" if digest is None else digest)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def same_run(cfg: config_lib.Config, digest: str | None, record: dict) -> bool:
+    """Whether a run's `record` (its `fingerprint` and recorded `config`) is `cfg`'s on the same data.
+
+    A run made before some config fields existed recorded a config without them, so its
+    fingerprint differs. It is still this run when its recorded config, completed with today's
+    defaults, is `cfg`'s, and still hashes to its fingerprint with today's data digest (the data
+    file is unchanged). This holds because a new field's default keeps the earlier behaviour.
+    """
+    if record["fingerprint"] == fingerprint(cfg, digest):
+        return True
+    old = record.get("config")
+    if not isinstance(old, dict) or _hash(old, digest) != record["fingerprint"]:
+        return False
+    try:
+        return config_lib.recorded(config_lib.to_config(old)) == config_lib.recorded(cfg)
+    except (config_lib.ConfigError, ValueError, TypeError):
+        return False
 
 
 def data_record(dataset: data_lib.Dataset) -> dict:
@@ -145,15 +168,16 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
     clock = trainer_lib.PhaseClock()
     digest = data_digest(cfg)
     fp = fingerprint(cfg, digest)
-    folder_lib.claim(out_dir, fp, results=RESULTS, produced=PRODUCED, overwrite=cfg.run.overwrite)
+    is_this_run = lambda record: same_run(cfg, digest, record)  # noqa: E731
+    folder_lib.claim(out_dir, is_this_run, results=RESULTS, produced=PRODUCED, overwrite=cfg.run.overwrite)
     with clock.phase("data"):
         dataset = build_dataset(cfg)
     if dataset.eval_y is not None:  # an undefined metric is refused before any training
         eval_lib.check_targets(dataset.eval_y, dataset.state_basis)
     step_cfg = step_config(cfg, dataset)
-    trainer_lib.check_resumable(cfg, out_dir, fp)
+    trainer_lib.check_resumable(cfg, out_dir, is_this_run)
     ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
-    state, train_info = trainer_lib.train(cfg, dataset, out_dir, step_cfg, fp, clock)
+    state, train_info = trainer_lib.train(cfg, dataset, out_dir, step_cfg, fp, clock, is_this_run)
     diverged = [{"seed": s, "epoch": int(state.diverged_epoch[s])} for s in range(cfg.train.seeds) if state.diverged[s]]
     record = data_record(dataset) | ({} if digest is None else {"sha256": digest})
     results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": record, "diverged": diverged}

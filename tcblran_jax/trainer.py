@@ -118,9 +118,9 @@ def restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like: train_lib.TrainSt
     raise config_lib.ConfigError(f"no readable checkpoint in {out_dir}/{CHECKPOINTS}; remove it to start afresh")
 
 
-def check_resumable(cfg: config_lib.Config, out_dir: str, fingerprint: str) -> None:
+def check_resumable(cfg: config_lib.Config, out_dir: str, is_this_run) -> None:
     """Refuse, before anything is written, a folder whose checkpoints this run may not continue:
-    any without `run.resume=true`, another config's with it."""
+    any without `run.resume=true`, another config's with it (`is_this_run(meta)` false)."""
     ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, CHECKPOINTS))
     try:
         latest = ckpts.latest_epoch()
@@ -130,21 +130,22 @@ def check_resumable(cfg: config_lib.Config, out_dir: str, fingerprint: str) -> N
             raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass run.resume=true to continue it "
                                          "or run.overwrite=true to start afresh")
         try:
-            recorded = ckpts.meta(latest)["fingerprint"]
+            meta = ckpts.meta(latest)
         except Exception:  # an unreadable newest checkpoint: `resume` sets it aside and checks an older one
             return
-        if recorded != fingerprint:
+        if not is_this_run(meta):
             raise config_lib.ConfigError(f"run.resume=true but {out_dir} was trained with a different config")
     finally:
         ckpts.close()
 
 
-def resume(cfg: config_lib.Config, plan: Plan, ckpts: ckpt_lib.Checkpoints, state, out_dir: str):
-    """`(state, start_epoch, meta)`: the latest readable checkpoint when resuming, else `state` at 0."""
+def resume(plan: Plan, ckpts: ckpt_lib.Checkpoints, state, out_dir: str, is_this_run):
+    """`(state, start_epoch, meta)`: the latest readable checkpoint when resuming (refused where
+    `is_this_run(meta)` is false), else `state` at 0."""
     if ckpts.latest_epoch() is None:
         return state, 0, None
     host_state, meta = restore_latest_readable(ckpts, jax.tree.map(np.asarray, state), out_dir)
-    if meta["fingerprint"] != plan.fingerprint:
+    if not is_this_run(meta):
         raise config_lib.ConfigError(f"run.resume=true but {out_dir} was trained with a different config")
     log.info("resumed from the checkpoint at epoch %d", int(meta["epoch"]))
     return jax.tree.map(jnp.asarray, host_state), int(meta["epoch"]), meta
@@ -227,8 +228,9 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
 
 
 def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, step_cfg: train_lib.StepConfig,
-          fingerprint: str, clock: PhaseClock) -> tuple[train_lib.TrainState, dict]:
-    """Train `train.seeds` models as one program, checkpointing into `out_dir` and resuming from it.
+          fingerprint: str, clock: PhaseClock, is_this_run) -> tuple[train_lib.TrainState, dict]:
+    """Train `train.seeds` models as one program, checkpointing into `out_dir` and resuming from it
+    (its checkpoints' meta accepted by `is_this_run`).
 
     Returns the stacked final state (host arrays) and how it ran (devices, steps per epoch, the
     epoch it resumed at); `clock` gets the phases' seconds.
@@ -242,7 +244,7 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, step_cfg: trai
             state = fresh_state(cfg, step_cfg)
         ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, CHECKPOINTS))
         with clock.phase("restore"):
-            state, start, meta = resume(cfg, run_plan, ckpts, state, out_dir)
+            state, start, meta = resume(run_plan, ckpts, state, out_dir, is_this_run)
         if meta is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
             clock.add_trained(meta)
         state = devices_lib.shard_seeds(state, run_plan.mesh)

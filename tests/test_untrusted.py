@@ -355,3 +355,31 @@ def test_config_values_are_accepted_or_refused_by_name(field, value):
         assert field in str(err) or "horizon" in str(err) or "training window" in str(err), str(err)
         return
     assert getattr(getattr(cfg, section), key) == value
+
+
+# a config field added since a run was made does not orphan the run
+def _legacy(record: dict, drop=("train", "ema_decay"), **changes) -> dict:
+    """`record` as a version before the field `drop` existed wrote it (config and fingerprint)."""
+    config = json.loads(json.dumps(record["config"]))
+    del config[drop[0]][drop[1]]
+    for dotted, value in changes.items():
+        section, key = dotted.split("__")
+        config[section][key] = value
+    return record | {"config": config, "fingerprint": run_lib._hash(config, None)}
+
+
+def test_a_run_made_before_a_config_field_existed_is_the_same_run(finished, tmp_path):
+    cfg, record = tiny(), finished[1]
+    assert run_lib.same_run(cfg, None, record)
+    assert run_lib.same_run(cfg, None, _legacy(record))  # completed with today's default: ema_decay 0
+    assert not run_lib.same_run(cfg, None, _legacy(record, train__lr=0.5))  # another config
+    assert not run_lib.same_run(tiny(train={"ema_decay": 0.9}), None, _legacy(record))
+    forged = _legacy(record) | {"fingerprint": record["fingerprint"][::-1]}
+    assert not run_lib.same_run(cfg, None, forged)  # its config does not hash to its fingerprint
+    assert not run_lib.same_run(cfg, "0" * 64, _legacy(record))  # another data file
+    # end to end: the finished run in the old format is re-evaluated, not refused
+    out = _copy_run(finished[0], tmp_path / "run")
+    (out / "results.json").write_text(json.dumps(_legacy(record)))
+    resumed = run_lib.train_and_evaluate(tiny(run={"resume": True}), str(out))
+    assert resumed["evaluation"]["summary"] == record["evaluation"]["summary"]
+    assert json.loads((out / "results.json").read_text())["fingerprint"] == record["fingerprint"]

@@ -62,9 +62,9 @@ def _row(setting, problem, name, predictor, free_error, solves: int) -> dict:
 
 
 def solve_parts(mpc: MPC, problem: study_lib.Problem, predictor, repeats: int = 200) -> dict:
-    """Median ms of the pieces of one `sqp` iteration (one model, the first state, the zero plan):
-    the residuals' Jacobian, the box QP, and one residual evaluation (each iteration checks its
-    step with one). A solve is `mpc.iterations` of these, fused into one program."""
+    """Median ms of the pieces of an `sqp` solve (one model, the first state, the zero plan): the
+    residuals with their Jacobian, the box QP, and one residual evaluation. A solve of n iterations
+    is n of the first two and one of the last, fused into one program."""
     if predictor.members is not None:
         predictor = predictor.member(0)
     H, m = mpc.horizon, predictor.input_dim
@@ -73,12 +73,11 @@ def solve_parts(mpc: MPC, problem: study_lib.Problem, predictor, repeats: int = 
         target, scored = jnp.asarray(problem.reference[0, 1:H + 1]), jnp.ones(H)
         u, u_prev = jnp.zeros(H * m), jnp.zeros(m)
 
-        def residual(p, v):
-            return mpc_lib.residuals(mpc, p, y, target, scored, u_prev, v.reshape(H, m))
-
-        jacobian = jax.jit(lambda p, v: jax.jacfwd(lambda w: residual(p, w))(v))
+        problem = (y, target, scored, u_prev)
+        residual = lambda p, v: mpc_lib.residuals(mpc, p, *problem, v.reshape(H, m))  # noqa: E731
+        jacobian = jax.jit(lambda p, v: mpc_lib.linearised_residuals(mpc, p, *problem, v.reshape(H, m)))
         qp = jax.jit(lambda jac, r, v: mpc_lib.gauss_newton_step(mpc, jac, r, v))
-        jac, r = jacobian(predictor, u), residual(predictor, u)
+        jac, r = jacobian(predictor, u)
         pieces = {"jacobian": (jacobian, predictor, u), "qp": (qp, jac, r, u), "residual": (jax.jit(residual), predictor, u)}
         return {name: _median_ms(f, args, repeats) for name, (f, *args) in pieces.items()}
 

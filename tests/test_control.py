@@ -16,6 +16,7 @@ from scipy.optimize import lsq_linear
 from tcblran_jax import control, model as model_lib, peers, systems
 from tcblran_jax.config import ConfigError
 from tcblran_jax.control import loop as loop_lib
+from tcblran_jax.control import mpc as mpc_lib
 from tcblran_jax.control.mpc import MPC, plan
 from tcblran_jax.data import DataError, Scaler, lift_matrix
 from tcblran_jax.loading import from_parts
@@ -133,6 +134,26 @@ def test_learned_predictor_is_the_models_prediction(learned, pendulum):
         median = np.asarray(control.learned_predictor(learned, Q, "median").states(jnp.asarray(y0), jnp.asarray(u)))
     np.testing.assert_allclose(states, np.asarray(learned.predict(y0, u)) @ Q, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(median, np.asarray(learned.predict(y0, u, "median")) @ Q, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("ensemble", [None, "median", "mean"])
+def test_linearised_residuals_match_forward_mode_of_the_residuals(learned, pendulum, ensemble):
+    """The learned predictors' chained Jacobian (forward through the latents, reverse through the
+    decoder), through the residuals, against `jax.jacfwd` of the residuals themselves."""
+    _, Q, x = pendulum
+    mpc, H = MPC(horizon=6, effort_weight=1e-2, rate_weight=1e-1), 6
+    predictor = control.learned_predictor(learned, Q, ensemble)
+    predictor = predictor.member(0) if ensemble is None else predictor
+    assert predictor.jacobian is not None
+    with jax.enable_x64(True):
+        y, target = jnp.asarray(x[0, 0] @ Q.T), jnp.asarray(x[0, 1:H + 1])
+        u = jnp.asarray(jax.random.uniform(jax.random.key(5), (H, 1), minval=-0.15, maxval=0.15), jnp.float64)
+        problem = (mpc, predictor, y, target, jnp.ones(H), jnp.array([0.05]))
+        jac, r = mpc_lib.linearised_residuals(*problem, u)
+        reference = jax.jacfwd(lambda v: mpc_lib.residuals(*problem, v.reshape(H, 1)))(u.ravel())
+        np.testing.assert_array_equal(np.asarray(r), np.asarray(mpc_lib.residuals(*problem, u)))
+    np.testing.assert_allclose(np.asarray(jac), np.asarray(reference), rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(jac)[: H * 2]).max() > 1e-3  # the tracking rows depend on the plan
 
 
 @pytest.mark.parametrize("name", ["dmdc", "edmdc", "bilinear_edmd", "edmdc_relift", "bilinear_edmd_relift"])

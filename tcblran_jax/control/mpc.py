@@ -61,7 +61,26 @@ class MPC:
 def residuals(mpc: MPC, predictor, y, target, scored, u_prev, u):
     """The stacked residuals whose half squared norm is the cost of the plan `u (H, m)`; `scored (H,)`
     is 1 for the steps whose state is tracked, 0 past the end of the task (a shrinking horizon)."""
-    x = predictor.states(y, u)[1:]
+    return _residuals_of(mpc, predictor.states(y, u)[1:], target, scored, u_prev, u)
+
+
+def linearised_residuals(mpc: MPC, predictor, y, target, scored, u_prev, u):
+    """`residuals` at the plan `u (H, m)` and their Jacobian `(R, H m)`, from the predictor's
+    states and state Jacobian (`Predictor.states_and_jacobian`)."""
+    x, jac_x = predictor.states_and_jacobian(y, u)
+    # The residuals are affine in the states and the plan, so their Jacobian is written out block
+    # by block, in `_residuals_of`'s order: jax.jacfwd through them added about 0.1 ms to each
+    # linearisation (the states' Jacobian takes about 0.35 ms for one learned model).
+    n = u.size
+    eye = jnp.eye(n, dtype=u.dtype)
+    tracking = (scored[:, None, None, None] * jac_x[1:]).reshape(-1, n).astype(u.dtype)
+    rate = eye - jnp.eye(n, k=-u.shape[1], dtype=u.dtype)  # du_k = u_k - u_{k-1}
+    jac = jnp.concatenate([math.sqrt(mpc.tracking_weight) * tracking, math.sqrt(mpc.effort_weight) * eye,
+                           math.sqrt(mpc.rate_weight) * rate])
+    return jac, _residuals_of(mpc, x[1:], target, scored, u_prev, u)
+
+
+def _residuals_of(mpc: MPC, x, target, scored, u_prev, u):
     du = u - jnp.concatenate([u_prev[None], u[:-1]])
     return jnp.concatenate([math.sqrt(mpc.tracking_weight) * (scored[:, None] * (x - target)).ravel(),
                             math.sqrt(mpc.effort_weight) * u.ravel(), math.sqrt(mpc.rate_weight) * du.ravel()])
@@ -73,23 +92,38 @@ def plan(mpc: MPC, predictor, y, target, u_prev, u_warm, scored=None):
     the steps where `scored (H,)` is 1 (default all); with the solver's inner iteration count."""
     shape = u_warm.shape
     scored = jnp.ones(shape[:1], target.dtype) if scored is None else scored
-    cost_of = lambda flat: residuals(mpc, predictor, y, target, scored, u_prev, flat.reshape(shape))  # noqa: E731
+    problem = (mpc, predictor, y, target, scored, u_prev)
+    residual = lambda flat: residuals(*problem, flat.reshape(shape))  # noqa: E731
     start = jnp.clip(u_warm, -mpc.u_max, mpc.u_max).ravel()
-    u, iterations = (_sqp if mpc.solver == Solver.sqp else _lm)(mpc, cost_of, start)
+    if mpc.solver == Solver.sqp:
+        u, iterations = _sqp(mpc, lambda flat: linearised_residuals(*problem, flat.reshape(shape)), residual, start)
+    else:
+        u, iterations = _lm(mpc, residual, start)
     return jnp.clip(u, -mpc.u_max, mpc.u_max).reshape(shape), iterations
 
 
-def _sqp(mpc: MPC, residual, u0):
-    def step(carry, _):
-        u, count = carry
-        jac, r = jax.jacfwd(lambda v: (residual(v),) * 2, has_aux=True)(u)
+def _sqp(mpc: MPC, linearise, residual, u0):
+    """`mpc.iterations` Gauss-Newton steps from `u0`, each kept only if it does not raise the cost.
+    A step's candidate is checked with the residuals its own linearisation computes, which the next
+    step needs anyway; only the last candidate is checked by a residual evaluation alone."""
+    def propose(u, jac, r):
         d, iters = gauss_newton_step(mpc, jac.astype(u.dtype), r.astype(u.dtype), u)
-        candidate = jnp.clip(u + d, -mpc.u_max, mpc.u_max)
-        better = jnp.sum(jnp.square(residual(candidate))) <= jnp.sum(jnp.square(r))
-        return (jnp.where(better, candidate, u), count + iters), None
+        return jnp.clip(u + d, -mpc.u_max, mpc.u_max), iters
 
-    (u, count), _ = jax.lax.scan(step, (u0, jnp.zeros((), jnp.int32)), None, length=mpc.iterations)
-    return u, count
+    def step(carry, _):
+        u, jac, r, count = carry
+        candidate, iters = propose(u, jac, r)
+        jac_c, r_c = linearise(candidate)
+        better = jnp.sum(jnp.square(r_c)) <= jnp.sum(jnp.square(r))
+        keep = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+        return (keep(candidate, u), keep(jac_c, jac), keep(r_c, r), count + iters), None
+
+    jac, r = linearise(u0)
+    (u, jac, r, count), _ = jax.lax.scan(step, (u0, jac, r, jnp.zeros((), jnp.int32)), None,
+                                         length=mpc.iterations - 1)
+    candidate, iters = propose(u, jac, r)
+    better = jnp.sum(jnp.square(residual(candidate))) <= jnp.sum(jnp.square(r))
+    return jnp.where(better, candidate, u), count + iters
 
 
 def gauss_newton_step(mpc: MPC, jac, r, u):

@@ -25,19 +25,31 @@ from tcblran_jax.systems import ControlAffineSystem
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["params"],
-                   meta_fields=["forward", "static", "input_dim", "members"])
+                   meta_fields=["forward", "static", "input_dim", "members", "jacobian"])
 @dataclasses.dataclass(frozen=True)
 class Predictor:
-    """`forward(static, params, y (n,), u (H, m)) -> x (H+1, d)`, index 0 the measured state's estimate."""
+    """`forward(static, params, y (n,), u (H, m)) -> x (H+1, d)`, index 0 the measured state's estimate.
+
+    `jacobian(static, params, y, u) -> (x, dx/du (H+1, d, H, m))` where a predictor has a cheaper
+    one than `jax.jacfwd` of `forward` (the default).
+    """
 
     forward: Callable
     static: Any  # hashable settings of `forward`
     params: Any
     input_dim: int
     members: int | None = None  # params stacked over this many members, each its own predictor
+    jacobian: Callable | None = None
 
     def states(self, y, u):
         return self.forward(self.static, self.params, y, u)
+
+    def states_and_jacobian(self, y, u):
+        """The states under `u (H, m)` and their Jacobian `(H+1, d, H, m)`."""
+        if self.jacobian is not None:
+            return self.jacobian(self.static, self.params, y, u)
+        jac, x = jax.jacfwd(lambda v: (self.states(y, v),) * 2, has_aux=True)(u)
+        return x, jac
 
     def member(self, i: int) -> "Predictor":
         """Member `i` of a stacked predictor."""
@@ -49,13 +61,36 @@ class Predictor:
 
 def _learned_states(static, p, y, u):
     spec, head_spec, reencode_every = static
-    y_scaled = (2.0 * (y - p["low"]) / p["span"] - 1.0).astype(jnp.float32)
+    y_scaled = _scaled(p, y)
     u = u.astype(jnp.float32)
     if reencode_every is not None:  # re-encoding needs the whole observation
         y_hat = model_lib.rollout(spec, p["net"], y_scaled, u, reencode_every=reencode_every)
         return ((y_hat + 1.0) * _row(p["span"]) / 2.0 + _row(p["low"])) @ p["basis"]
     z = model_lib.latent_rollout(spec, p["net"], model_lib.encode(spec, p["net"], y_scaled), u)
-    return model_lib.decode(head_spec, {"decoder": p["head"]}, z) + p["offset"][None]
+    return jax.vmap(lambda zk: _head(head_spec, p, zk))(z)
+
+
+def _learned_jacobian(static, p, y, u):
+    """`_learned_states` and its Jacobian, chained by hand: forward mode through the latent
+    recurrence (H m tangents of an N_l-vector), reverse mode through the decoder at each predicted
+    latent state (d cotangents). `jax.jacfwd` of the whole would push all H m tangents through the
+    decoder, several times the work (docs/control.md §6)."""
+    spec, head_spec, _ = static
+    z0 = model_lib.encode(spec, p["net"], _scaled(p, y))
+    rollout = lambda v: model_lib.latent_rollout(spec, p["net"], z0, v)  # noqa: E731
+    dz, z = jax.jacfwd(lambda v: (rollout(v),) * 2, has_aux=True)(u.astype(jnp.float32))  # (H+1, N_l, H, m)
+    head = lambda zk: _head(head_spec, p, zk)  # noqa: E731
+    x = jax.vmap(head)(z)
+    return x, jnp.einsum("kdl,klhm->kdhm", jax.vmap(jax.jacrev(head))(z), dz)  # dhead (H+1, d, N_l)
+
+
+def _scaled(p, y):
+    return (2.0 * (y - p["low"]) / p["span"] - 1.0).astype(jnp.float32)
+
+
+def _head(head_spec, p, z):
+    """The state `(d,)` of one latent state `z (N_l,)`: the decoder with the state head folded in."""
+    return model_lib.decode(head_spec, {"decoder": p["head"]}, z) + p["offset"]
 
 
 def _row(a):
@@ -66,6 +101,15 @@ def _row(a):
 def _ensemble_states(static, p, y, u):
     *one_static, kept, how = static
     return ensemble_of(jax.vmap(lambda q: _learned_states(tuple(one_static), q, y, u))(p), kept, how)
+
+
+def _ensemble_jacobian(static, p, y, u):
+    """The ensemble's states and Jacobian from its members': each predicted coordinate is the mean
+    or median of the members' same coordinate, so its gradient weights the members' rows."""
+    *one_static, kept, how = static
+    xs, jacs = jax.vmap(lambda q: _learned_jacobian(tuple(one_static), q, y, u))(p)
+    weights = jax.grad(lambda a: jnp.sum(ensemble_of(a, kept, how)))(xs)  # (S, H+1, d)
+    return ensemble_of(xs, kept, how), jnp.einsum("skd,skdhm->kdhm", weights, jacs)
 
 
 def _state_head(spec, net, low, span, basis):
@@ -92,9 +136,12 @@ def learned_predictor(model: LearnedModel, state_basis, ensemble: str | None = N
     p = {"net": model.params, "head": head, "offset": offset,
          **{k: jnp.broadcast_to(v, (S, *v.shape)) for k, v in (("low", low), ("span", span), ("basis", basis))}}
     static = (model.spec, dataclasses.replace(model.spec, obs_dim=basis.shape[1]), model.reencode_every)
+    chained = model.reencode_every is None  # re-encoding breaks the latent chain: jax.jacfwd then
     if how is not None:
-        return Predictor(_ensemble_states, (*static, model.kept, how), p, model.input_dim)
-    return Predictor(_learned_states, static, p, model.input_dim, members=S)
+        return Predictor(_ensemble_states, (*static, model.kept, how), p, model.input_dim,
+                         jacobian=_ensemble_jacobian if chained else None)
+    return Predictor(_learned_states, static, p, model.input_dim, members=S,
+                     jacobian=_learned_jacobian if chained else None)
 
 
 # ---------------------------------------------------------------- the classical peers

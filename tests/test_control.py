@@ -103,7 +103,23 @@ def test_first_input_matches_scipy_bounded_least_squares():
     rhs = np.concatenate([(target - free).ravel(), np.zeros(H * m), np.sqrt(0.02) * np.r_[u_prev, np.zeros((H - 1) * m)]])
     reference = lsq_linear(M, rhs, bounds=(-u_max, u_max), tol=1e-12).x.reshape(H, m)
     assert np.any(np.isclose(np.abs(reference), u_max))  # the bound is active somewhere
-    np.testing.assert_allclose(np.asarray(u_plan), reference, atol=2e-4)
+    np.testing.assert_allclose(np.asarray(u_plan), reference, atol=1e-7)
+
+
+@pytest.mark.parametrize("far", [0.1, 1.0, 100.0])
+def test_box_qp_step_is_exact_and_stops_before_the_cap(far):
+    """`gauss_newton_step` against scipy's bounded least squares on ill-conditioned problems, from
+    nearly unconstrained (`far` small) to every bound held with large multipliers (`far` large),
+    where qpax alone never meets an absolute tolerance (its multipliers are floored)."""
+    rng = np.random.default_rng(int(far * 10))
+    n, mpc = 12, MPC(horizon=12, u_max=0.15)
+    jac = rng.normal(size=(30, n)) @ np.diag(np.logspace(0, -3, n))  # condition number 1e3
+    r, u = far * rng.normal(size=30), rng.uniform(-0.1, 0.1, n)
+    with jax.enable_x64(True):
+        d, iterations = jax.jit(lambda *a: mpc_lib.gauss_newton_step(mpc, *a))(jac, r, u)
+    reference = lsq_linear(jac, -r, bounds=(-0.15 - u, 0.15 - u), tol=1e-14, lsq_solver="exact").x
+    np.testing.assert_allclose(np.asarray(d), reference, atol=1e-7)
+    assert int(iterations) < mpc.qp_iterations
 
 
 @settings(max_examples=8, deadline=None)

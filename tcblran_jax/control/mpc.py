@@ -22,6 +22,9 @@ import qpax
 from tcblran_jax.config import ConfigError
 
 
+QP_TOLERANCE = 1e-7  # the interior point's KKT residual (see `qp_tolerance`)
+
+
 class Solver(enum.StrEnum):
     sqp = "sqp"
     lm = "lm"
@@ -128,19 +131,57 @@ def _sqp(mpc: MPC, linearise, residual, u0):
 
 def gauss_newton_step(mpc: MPC, jac, r, u):
     """The step `d` from `u` that minimises `||r + jac d||^2` inside the box (qpax's interior
-    point), with its iteration count."""
+    point, then `polish`), with the interior point's iteration count."""
     n = u.size
     gauss_newton = jac.T @ jac
     # qpax's tolerances are absolute: scale the QP to a unit mean curvature (the minimiser is the
     # same), with a relative damping that keeps it strictly convex
     scale = 1.0 / (jnp.trace(gauss_newton) / n + 1e-30)
+    hessian, gradient = scale * gauss_newton + 1e-9 * jnp.eye(n), scale * (jac.T @ r)
     box = jnp.concatenate([jnp.eye(n), -jnp.eye(n)])
     h = jnp.concatenate([mpc.u_max - u, mpc.u_max + u])
     with jax.numpy_rank_promotion("allow"):  # qpax relies on NumPy's implicit rank promotion
-        d, *_, iters = qpax.solve_qp(scale * gauss_newton + 1e-9 * jnp.eye(n), scale * (jac.T @ r),
-                                     jnp.zeros((0, n)), jnp.zeros((0,)), box, h,
-                                     max_iter=mpc.qp_iterations, solver_tol=1e-7)
-    return d, iters
+        d, slack, dual, *_, iters = qpax.solve_qp(hessian, gradient, jnp.zeros((0, n)), jnp.zeros((0,)), box, h,
+                                                  max_iter=mpc.qp_iterations,
+                                                  solver_tol=qp_tolerance(mpc, hessian, gradient))
+    return polish(hessian, gradient, d, -mpc.u_max - u, mpc.u_max - u, dual > slack), iters
+
+
+def qp_tolerance(mpc: MPC, hessian, gradient):
+    """`QP_TOLERANCE`, loosened only as far as qpax can meet it.
+
+    qpax floors its slacks and multipliers at sqrt(eps) (1.5e-8 in float64), so its
+    complementarity residual cannot fall below sqrt(eps) times the largest multiplier. At a
+    solution a bound's multiplier is `|(hessian d + gradient)_i| <= |gradient|_inf + |hessian|_inf
+    2 u_max`. Below twice that floor a tolerance is never met, and every QP whose bounds hold with
+    large multipliers (a saturated input) would run to `qp_iterations`.
+    """
+    multipliers = jnp.max(jnp.abs(gradient)) + 2.0 * mpc.u_max * jnp.max(jnp.sum(jnp.abs(hessian), axis=1))
+    floor = math.sqrt(float(jnp.finfo(hessian.dtype).eps))
+    return jnp.maximum(QP_TOLERANCE, 2.0 * floor * (1.0 + multipliers))
+
+
+def polish(hessian, gradient, d, lower, upper, active):
+    """The exact minimiser on the active set an interior point found, where it is one (else `d`).
+
+    `active (2n,)` marks the upper then the lower bounds the interior point holds active. With
+    those fixed, the free entries solve `hessian_ff d_f = -(gradient + hessian d_fixed)_f`; the
+    result is kept if it stays inside the box, its multipliers have the right sign, and it does not
+    cost more. This is OSQP's solution polishing, which qpax does not have.
+    """
+    n = d.size
+    at_upper, at_lower = active[:n], active[n:] & ~active[:n]
+    fixed = at_upper | at_lower
+    bound = jnp.where(at_upper, upper, lower) * fixed
+    system = jnp.where(fixed[:, None] | fixed[None, :], jnp.eye(n, dtype=d.dtype), hessian)
+    rhs = jnp.where(fixed, bound, -(gradient + hessian @ bound))
+    polished = jnp.linalg.solve(system, rhs)
+    slope = hessian @ polished + gradient  # the cost's gradient: <= 0 at an upper bound, >= 0 at a lower
+    cost = lambda v: 0.5 * v @ hessian @ v + gradient @ v  # noqa: E731
+    ok = (jnp.all(jnp.isfinite(polished)) & jnp.all((polished >= lower) & (polished <= upper))
+          & jnp.all(jnp.where(at_upper, slope <= 0, True)) & jnp.all(jnp.where(at_lower, slope >= 0, True))
+          & (cost(polished) <= cost(d)))
+    return jnp.where(ok, polished, d)
 
 
 def _lm(mpc: MPC, residual, u0):

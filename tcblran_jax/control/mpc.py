@@ -3,8 +3,9 @@ the original state coordinates plus input effort and input-rate terms, inside th
 
 Two solvers (docs/control.md compares them):
 - `sqp` (default): Gauss-Newton on the predictor, each step a box-constrained QP solved by qpax's
-  interior point; the bound holds exactly (the step is clipped to the box) and a step that does
-  not lower the cost is refused. For a predictor linear in the inputs one step is the exact QP.
+  interior point and polished on its active set; the bound holds exactly (the step is clipped to
+  the box) and a step that does not lower the cost is refused. For a predictor linear in the
+  inputs one step is the exact QP.
 - `lm`: optimistix Levenberg-Marquardt on `u = u_max tanh(v)`; inside the box by construction.
 """
 

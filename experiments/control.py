@@ -22,6 +22,7 @@ from omegaconf import MISSING, OmegaConf
 from tcblran_jax import folder, loading
 from tcblran_jax.cli import refuse_bad_input
 from tcblran_jax.config import ConfigError
+from tcblran_jax.choices import Split
 from tcblran_jax.control import MPC, Solver, Task
 from tcblran_studies import control as study_lib
 from tcblran_studies import control_report
@@ -43,7 +44,8 @@ class ControlSettings:
     qp_iterations: int = _MPC["qp_iterations"]
     disturbance_gain: float = _MPC["disturbance_gain"]  # offset-free MPC (0: off; 1: DMC's bias update)
     snr_db: Optional[float] = None  # measurement noise of the plant; None: clean
-    num_ics: Optional[int] = None  # the first N test initial states (None: all 30)
+    split: Split = Split.test  # the run's trajectories that give initial states and references
+    num_ics: Optional[int] = None  # the first N initial states of the split (None: all 30)
     steps: Optional[int] = None  # control steps (None: the test trajectories' length)
     seeds: Optional[int] = None  # the first S model seeds controlled one by one (None: all)
 
@@ -67,7 +69,8 @@ def setting(c: ControlSettings, train_u_max: float) -> study_lib.Setting:
         if value is not None and value < 1:
             raise ConfigError(f"control.{name}={value} must be >= 1 (or null: all)")
     mpc = MPC(**{k: getattr(c, k) for k in _MPC if k != "u_max"}, u_max=train_u_max if c.u_max is None else c.u_max)
-    return study_lib.Setting(Task(c.task), mpc, snr_db=c.snr_db, num_ics=c.num_ics, steps=c.steps, seeds=c.seeds)
+    return study_lib.Setting(Task(c.task), mpc, snr_db=c.snr_db, num_ics=c.num_ics, steps=c.steps, seeds=c.seeds,
+                             split=Split(c.split))
 
 
 def run(cfg) -> list[str]:

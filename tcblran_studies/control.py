@@ -23,6 +23,7 @@ from tcblran_jax import data as data_lib
 from tcblran_jax import peers
 from tcblran_jax import run as run_lib
 from tcblran_jax import systems as systems_lib
+from tcblran_jax.choices import Split
 from tcblran_jax.config import ConfigError
 from tcblran_jax.control.mpc import MPC, plan
 from tcblran_jax.evaluate import json_list, stats
@@ -39,10 +40,11 @@ class Setting:
     task: control_lib.Task
     mpc: MPC
     snr_db: float | None = None  # measurement noise; None: clean
-    num_ics: int | None = None  # the first N test initial states (None: all)
+    num_ics: int | None = None  # the first N initial states of the split (None: all)
     steps: int | None = None  # control steps (None: the test trajectories' length)
     seeds: int | None = None  # the first S model seeds run per seed (None: all; an ensemble uses all)
     timed_solves: int = 50
+    split: Split = Split.test  # whose trajectories give the initial states and references
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +65,7 @@ def problem(run_dir: str, setting: Setting, allowed_targets=()) -> Problem:
     cfg = run_lib.recorded_config(results, allowed_targets)
     if cfg.system.name == "from_file" and cfg.system._target_ is None:
         raise ConfigError(f"run_dir={run_dir!r} trained on a data file: control needs the true system as the plant")
-    dataset = run_lib.rebuild_dataset(results, allowed_targets=allowed_targets)
+    dataset = run_lib.rebuild_dataset(results, str(setting.split), allowed_targets=allowed_targets)
     system = systems_lib.make_system(cfg.system.name, cfg.system.params, cfg.system._target_)
     model = from_run(run_dir, results)
     if model.input_dim != system.input_dim:
@@ -110,7 +112,7 @@ def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
     for name, predictor in prob.controllers.items():
         trajectories[name], methods[name] = run_controller(setting, prob, predictor, free_error)
     return {"run": prob.info, "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
-            "snr_db": setting.snr_db, "num_ics": int(prob.x0.shape[0]), "steps": steps,
+            "snr_db": setting.snr_db, "split": str(setting.split), "num_ics": int(prob.x0.shape[0]), "steps": steps,
             "methods": methods, "wall_s": time.perf_counter() - t0,
             "backend": jax.default_backend()}, trajectories, prob.reference
 

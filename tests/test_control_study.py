@@ -12,10 +12,14 @@ import pytest
 from omegaconf import OmegaConf
 
 from experiments import control as command
+from experiments import control_iterations as iterations_command
 from tcblran_jax import config as config_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax.config import ConfigError
-from tcblran_studies import control_grid, control_report
+from tcblran_jax.choices import Split
+from tcblran_jax.control import MPC, Task
+from tcblran_studies import control as study_lib
+from tcblran_studies import control_grid, control_iterations, control_report
 
 from helpers import cli
 
@@ -75,3 +79,36 @@ def test_the_command_refuses_a_folder_that_is_not_a_run(tmp_path):
     proc = cli("experiments.control", f"run_dir={tmp_path}")
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "holds no results.json" in proc.stderr
+
+
+def test_a_study_on_the_validation_split_starts_from_its_own_trajectories(run_dir):
+    test, validation = (study_lib.problem(run_dir, study_lib.Setting(Task.track, MPC(), num_ics=3, steps=4, split=s))
+                        for s in (Split.test, Split.validation))
+    assert test.reference.shape == validation.reference.shape == (3, 5, 2)
+    assert np.all(np.abs(test.x0 - validation.x0) > 1e-6)  # other initial states, other references
+    np.testing.assert_array_equal(test.reference[:, 0], test.x0)
+    np.testing.assert_array_equal(validation.reference[:, 0], validation.x0)
+
+
+def test_the_iterations_table_compares_each_count_with_the_most():
+    rows = [{"run": "paper/r", "task": "track", "controller": "oracle", "iterations": c, "relative_to_none": v}
+            for c, v in ((1, 0.3), (2, 0.22), (5, 0.2))]
+    line = control_iterations.table(rows).splitlines()[2]
+    assert line == "| paper/r | track | oracle | 0.3 | 0.22 | 0.2 | 1.5 |"
+
+
+@pytest.mark.slow  # compiles two tasks x two counts x five controllers
+def test_the_iterations_study_runs_every_controller_at_every_count(run_dir, tmp_path):
+    rows = control_iterations.measure([run_dir], [1, 2], num_ics=2, seeds=1, steps=3, log=lambda _: None)
+    assert {(r["task"], r["iterations"]) for r in rows} == {(t, c) for t in ("track", "regulate") for c in (1, 2)}
+    assert {r["controller"] for r in rows} == {"oracle", "edmdc", "bilinear_edmd", "tcblran", "tcblran_median"}
+    text = control_iterations.write(str(tmp_path / "it"), rows, "test")
+    assert "| paper/tiny | track | oracle |" in text and (tmp_path / "it.json").is_file()
+
+
+@pytest.mark.parametrize("counts, needle", [("3", "two or more counts"), ("0,2", "two or more counts >= 1"),
+                                            ("1,x", "comma-separated integers")])
+def test_bad_iteration_counts_are_refused(counts, needle, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        iterations_command.main(["--iterations", counts, "some_run"])
+    assert exit_info.value.code == 2 and needle in capsys.readouterr().err

@@ -1,43 +1,59 @@
 """Gauss-Newton iterations per control step against closed-loop quality, on validation trajectories:
 
-    python -m experiments.control_iterations --out results/control/iterations RUN [RUN ...]
+    python -m experiments.control_iterations 'runs=[RUN,RUN]' out=results/control/iterations
 
 Each RUN is a finished run's folder; every controller of the control study (oracle, the peers, the
-run's model per seed) runs both tasks at each `--iterations` count, from the first `--num-ics`
-initial states of the run's validation trajectories. Writes `OUT.json` and `OUT.md`.
+run's model per seed) runs both tasks at each count of `iterations`, from the first `num_ics`
+initial states of the run's validation trajectory. Writes `OUT.json` and `OUT.md`.
 """
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
-import argparse
+import dataclasses
 import shlex
 import sys
+
+import hydra
+from hydra.core.config_store import ConfigStore
 
 from tcblran_jax.cli import refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import control_iterations
 
 
-@refuse_bad_input
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="results/control/iterations", help="output path without extension")
-    parser.add_argument("--iterations", default="1,2,3,5", help="comma-separated counts, the largest the reference")
-    parser.add_argument("--num-ics", type=int, default=10)
-    parser.add_argument("--seeds", type=int, default=3, help="model seeds controlled one by one")
-    parser.add_argument("runs", nargs="+")
-    args = parser.parse_args(argv)
-    try:
-        counts = sorted({int(c) for c in args.iterations.split(",")})
-    except ValueError:
-        raise ConfigError(f"--iterations={args.iterations!r}: expected comma-separated integers") from None
+@dataclasses.dataclass
+class ControlIterationsConfig:
+    runs: list[str] = dataclasses.field(default_factory=list)  # finished runs' folders
+    out: str = "results/control/iterations"  # output path without extension
+    iterations: list[int] = dataclasses.field(default_factory=lambda: [1, 2, 3, 5])  # the largest: the reference
+    num_ics: int = 10
+    seeds: int = 3  # model seeds controlled one by one
+    debug: bool = False
+
+
+ConfigStore.instance().store(name="control_iterations_schema", node=ControlIterationsConfig)
+
+
+def run(cfg) -> str:
+    """The command: measure `cfg.runs` and write the report; its Markdown."""
+    if not cfg.runs:
+        raise ConfigError("missing argument runs=[RUN,...]")
+    counts = sorted(set(cfg.iterations))
     if len(counts) < 2 or counts[0] < 1:
-        raise ConfigError(f"--iterations={args.iterations!r}: expected two or more counts >= 1")
-    rows = control_iterations.measure(args.runs, counts, num_ics=args.num_ics, seeds=args.seeds)
-    command = "python -m experiments.control_iterations " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
-    print(control_iterations.write(args.out, rows, command))
-    return 0
+        raise ConfigError(f"iterations={list(cfg.iterations)}: expected two or more counts >= 1")
+    for name in ("num_ics", "seeds"):
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"{name}={getattr(cfg, name)} must be >= 1")
+    rows = control_iterations.measure(list(cfg.runs), counts, num_ics=cfg.num_ics, seeds=cfg.seeds)
+    command = "python -m experiments.control_iterations " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    return control_iterations.write(cfg.out, rows, command)
+
+
+@hydra.main(config_path="conf_tools", config_name="control_iterations", version_base="1.3")
+@refuse_bad_input
+def main(cfg) -> None:
+    print(run(cfg))
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -106,9 +106,11 @@ def test_the_iterations_study_runs_every_controller_at_every_count(run_dir, tmp_
     assert "| paper/tiny | track | oracle |" in text and (tmp_path / "it.json").is_file()
 
 
-@pytest.mark.parametrize("counts, needle", [("3", "two or more counts"), ("0,2", "two or more counts >= 1"),
-                                            ("1,x", "comma-separated integers")])
-def test_bad_iteration_counts_are_refused(counts, needle, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        iterations_command.main(["--iterations", counts, "some_run"])
-    assert exit_info.value.code == 2 and needle in capsys.readouterr().err
+@pytest.mark.parametrize("overrides, needle", [({"iterations": [3]}, "two or more counts"),
+                                               ({"iterations": [0, 2]}, "two or more counts >= 1"),
+                                               ({"runs": []}, "missing argument runs"),
+                                               ({"num_ics": 0}, "num_ics=0 must be >= 1")])
+def test_bad_iteration_study_arguments_are_refused(overrides, needle):
+    cfg = OmegaConf.merge(OmegaConf.structured(iterations_command.ControlIterationsConfig), {"runs": ["r"]}, overrides)
+    with pytest.raises(ConfigError, match=needle):
+        iterations_command.run(cfg)

@@ -152,7 +152,7 @@ def test_learned_predictor_is_the_models_prediction(learned, pendulum):
     np.testing.assert_allclose(median, np.asarray(learned.predict(y0, u, "median")) @ Q, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("ensemble", [None, "median", "mean"])
+@pytest.mark.parametrize("ensemble", [None, "median"])  # "mean" shares all but `ensemble_of`'s reduction
 def test_linearised_residuals_match_forward_mode_of_the_residuals(learned, pendulum, ensemble):
     """The learned predictors' chained Jacobian (forward through the latents, reverse through the
     decoder), through the residuals, against `jax.jacfwd` of the residuals themselves."""

@@ -81,6 +81,7 @@ def test_the_command_refuses_a_folder_that_is_not_a_run(tmp_path):
     assert proc.stderr.strip().count("\n") == 0 and "holds no results.json" in proc.stderr
 
 
+@pytest.mark.slow  # the module's run fixture trains a run (18 s); the other fast tests here need none
 def test_a_study_on_the_validation_split_starts_from_its_own_trajectories(run_dir):
     test, validation = (study_lib.problem(run_dir, study_lib.Setting(Task.track, MPC(), num_ics=3, steps=4, split=s))
                         for s in (Split.test, Split.validation))

@@ -8,7 +8,6 @@ in docs/control.md come from the default pendulum run, `python -m experiments.ru
 from __future__ import annotations
 
 import dataclasses
-
 import time
 
 import jax
@@ -20,6 +19,7 @@ from tcblran_jax import control as control_lib
 from tcblran_jax.control import MPC, Solver
 from tcblran_jax.control import mpc as mpc_lib
 from tcblran_studies import control as study_lib
+
 
 def _named(problem: study_lib.Problem, model_name: str) -> dict:
     """The study's controllers under benchmark names: the run's model as `model`, and its seed
@@ -72,10 +72,9 @@ def solve_parts(mpc: MPC, problem: study_lib.Problem, predictor, repeats: int = 
         y = jnp.asarray(problem.x0[0] @ problem.plant.state_basis.T)
         target, scored = jnp.asarray(problem.reference[0, 1:H + 1]), jnp.ones(H)
         u, u_prev = jnp.zeros(H * m), jnp.zeros(m)
-
-        problem = (y, target, scored, u_prev)
-        residual = lambda p, v: mpc_lib.residuals(mpc, p, *problem, v.reshape(H, m))  # noqa: E731
-        jacobian = jax.jit(lambda p, v: mpc_lib.linearised_residuals(mpc, p, *problem, v.reshape(H, m)))
+        first_state = (y, target, scored, u_prev)  # the residuals' arguments after the predictor
+        residual = lambda p, v: mpc_lib.residuals(mpc, p, *first_state, v.reshape(H, m))  # noqa: E731
+        jacobian = jax.jit(lambda p, v: mpc_lib.linearised_residuals(mpc, p, *first_state, v.reshape(H, m)))
         qp = jax.jit(lambda jac, r, v: mpc_lib.gauss_newton_step(mpc, jac, r, v))
         jac, r = jacobian(predictor, u)
         pieces = {"jacobian": (jacobian, predictor, u), "qp": (qp, jac, r, u), "residual": (jax.jit(residual), predictor, u)}

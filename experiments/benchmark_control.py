@@ -1,7 +1,8 @@
-"""Benchmark the MPC on a finished run: `python -m experiments.benchmark_control run_dir=RUN [json=PATH]`.
+"""Benchmark the MPC: `python -m experiments.benchmark_control run_dir=RUN [table_runs=[RUN,...]] [json=PATH]`.
 
-One compiled solve (median, p95 ms), closed-loop throughput and quality, per solver, task and
-controller (see `tcblran_bench.control`).
+On `run_dir`: one compiled solve (median, p95 ms), closed-loop throughput and quality, per solver,
+task and controller. On `table_runs` (the runs of one setting, e.g. its BLRAN, tcBLRAN and
+tcblran_plus runs): the wall time of its full control table per task (see `tcblran_bench.control`).
 """
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
@@ -21,7 +22,8 @@ from tcblran_jax.config import ConfigError
 
 @dataclasses.dataclass
 class BenchmarkControlConfig:
-    run_dir: str = MISSING  # a finished run's folder
+    run_dir: Optional[str] = MISSING  # a finished run's folder (null: no solver rows)
+    table_runs: list[str] = dataclasses.field(default_factory=list)  # one setting's runs: time its full table
     json: Optional[str] = None  # where to write the results (default: print only)
     steps: int = 60  # control steps of each closed loop
     solves: int = 200  # timed single solves per controller
@@ -36,8 +38,8 @@ ConfigStore.instance().store(name="benchmark_control_schema", node=BenchmarkCont
 @refuse_bad_input
 def main(cfg) -> None:
     if OmegaConf.is_missing(cfg, "run_dir"):
-        raise ConfigError("missing argument run_dir=...")
-    results = bench.measure(cfg.run_dir, steps=cfg.steps, solves=cfg.solves, seeds=cfg.seeds)
+        raise ConfigError("missing argument run_dir=... (run_dir=null with table_runs=[...] times only the tables)")
+    results = bench.results(cfg.run_dir, list(cfg.table_runs), steps=cfg.steps, solves=cfg.solves, seeds=cfg.seeds)
     if cfg.json:
         ckpt_lib.write_json_atomic(cfg.json, results)
     print(bench.table(results))

@@ -1,13 +1,17 @@
 """Benchmark of the MPC: one compiled solve (median, p95) and closed-loop throughput per solver and
-controller, with the closed-loop quality that decides between the solvers.
+controller, with the closed-loop quality that decides between the solvers; and the wall time of a
+full table, every controller of one setting at the study's full size.
 
-`python -m experiments.benchmark_control run_dir=RUN [json=PATH]` (any finished run; the numbers
-in docs/control.md come from the default pendulum run, `python -m experiments.run`).
+`python -m experiments.benchmark_control run_dir=RUN [table_runs=[RUN,...]] [json=PATH]` (any
+finished runs; the numbers in docs/control.md come from the grid's paper-regime pendulum runs).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import tempfile
 import time
 
 import jax
@@ -19,6 +23,10 @@ from tcblran_jax import control as control_lib
 from tcblran_jax.control import MPC, Solver
 from tcblran_jax.control import mpc as mpc_lib
 from tcblran_studies import control as study_lib
+from tcblran_studies import control_grid, control_report
+
+# The default, and both solvers at the same three iterations (the comparison that chose `sqp`).
+VARIANTS = ((Solver.sqp, MPC().iterations), (Solver.sqp, 3), (Solver.lm, 3))
 
 
 def _named(problem: study_lib.Problem, model_name: str) -> dict:
@@ -30,25 +38,56 @@ def _named(problem: study_lib.Problem, model_name: str) -> dict:
     return out
 
 
-def measure(run_dir: str, *, steps: int = 60, solves: int = 200, seeds: int = 3) -> dict:
-    """For each solver and controller: solve ms (one model, one state), closed-loop wall and
+def measure(run_dir: str, *, steps: int = 60, solves: int = 200, seeds: int = 3) -> list[dict]:
+    """For each solver variant and controller: solve ms (one model, one state), closed-loop wall and
     solves per second over the test initial states x `seeds` members x `steps`, and the loops' scores."""
     rows = []
-    for solver in Solver:
+    for solver, iterations in dict.fromkeys(VARIANTS):  # once each, should the default be one of the others
         for task in control_lib.Task:
-            setting = study_lib.Setting(control_lib.Task(task), MPC(solver=solver), steps=steps, seeds=seeds)
+            mpc = MPC(solver=solver, iterations=iterations)
+            setting = study_lib.Setting(control_lib.Task(task), mpc, steps=steps, seeds=seeds)
             problem = study_lib.problem(run_dir, setting)
             model_name = next(k for k, v in problem.controllers.items() if v.members is not None)
             free = control_lib.free_response(problem.plant, problem.x0, steps)
             free_error, _ = control_lib.task_errors(task, free, problem.reference)
             for name, predictor in _named(problem, model_name).items():
-                row = _row(setting, problem, name, predictor, free_error, solves) | {"solver": str(solver),
-                                                                                     "task": str(task)}
-                if solver == Solver.sqp:
+                row = _row(setting, problem, name, predictor, free_error, solves) | {
+                    "solver": str(solver), "iterations": iterations, "task": str(task)}
+                if (solver, iterations) == VARIANTS[0]:
                     row["parts_ms"] = solve_parts(setting.mpc, problem, predictor)
                 rows.append(row)
+    return rows
+
+
+def full_tables(table_runs: list[str]) -> list[dict]:
+    """Per task, the wall seconds of one setting's full table as the grid runs it: every run's study
+    (all test initial states, all model seeds, the whole test trajectory, the default controller),
+    with the oracle and the peers once, compilation included."""
+    make = lambda task, u_max: study_lib.Setting(control_lib.Task(task), MPC(u_max=u_max))  # noqa: E731
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for task in map(str, control_lib.Task):
+            start = time.perf_counter()
+            control_grid.run_studies(tmp, "table", task, table_runs, make, log=lambda _: None)
+            wall = time.perf_counter() - start
+            studies = [_study_size(control_grid.study_dir(tmp, "table", r, task)) | {"run_dir": r} for r in table_runs]
+            out.append({"task": task, "wall_s": wall, "studies": studies})
+    return out
+
+
+def _study_size(study_dir: str) -> dict:
+    """A written study's wall seconds, size and closed loops per controller."""
+    with open(os.path.join(study_dir, control_report.RESULTS)) as f:
+        r = json.load(f)
+    loops = {name: int(np.size(m["per_ic"])) for name, m in r["methods"].items()}
+    return {"wall_s": r["wall_s"], "num_ics": r["num_ics"], "steps": r["steps"], "loops": loops}
+
+
+def results(run_dir: str | None, table_runs: list[str], **sizes) -> dict:
+    """The benchmark's JSON: the machine, the solver rows of `run_dir` and the full tables of `table_runs`."""
     return {"machine": machine_info(), "backend": jax.default_backend(), "devices": len(jax.local_devices()),
-            "run_dir": run_dir, "steps": steps, "rows": rows}
+            "run_dir": run_dir, "steps": sizes.get("steps"), "rows": measure(run_dir, **sizes) if run_dir else [],
+            "tables": full_tables(table_runs) if table_runs else []}
 
 
 def _row(setting, problem, name, predictor, free_error, solves: int) -> dict:
@@ -94,9 +133,12 @@ def _median_ms(f, args, repeats: int) -> float:
 def table(results: dict) -> str:
     from tcblran_studies.tables import markdown_table
 
-    header = ["solver", "task", "controller", "loops", "solve ms median", "solve ms p95", "solves/s in the loop",
+    header = ["solver", "iterations", "task", "controller", "loops", "solve ms median", "solve ms p95", "solves/s in the loop",
               "error vs none (median)", "ms: Jacobian / QP / residual"]
     parts = lambda r: " / ".join(f"{r['parts_ms'][k]:.2f}" for k in ("jacobian", "qp", "residual")) if "parts_ms" in r else ""  # noqa: E731
-    rows = [[r["solver"], r["task"], r["controller"], r["loops"], r["solve_ms"]["median"], r["solve_ms"]["p95"],
+    rows = [[r["solver"], r["iterations"], r["task"], r["controller"], r["loops"], r["solve_ms"]["median"], r["solve_ms"]["p95"],
              r["solves_per_s"], r["relative_to_none_median"], parts(r)] for r in results["rows"]]
-    return markdown_table(header, rows)
+    tables = [[t["task"], len(t["studies"]), sum(n for s in t["studies"] for k, n in s["loops"].items() if k != "none"),
+               t["studies"][0]["steps"], t["wall_s"]] for t in results["tables"]]
+    return "\n\n".join(markdown_table(h, r) for h, r in ((header, rows),
+                                                         (["full table: task", "studies", "closed loops", "steps", "wall s"], tables)) if r)

@@ -45,6 +45,7 @@ class Setting:
     seeds: int | None = None  # the first S model seeds run per seed (None: all; an ensemble uses all)
     timed_solves: int = 50
     split: Split = Split.test  # whose trajectories give the initial states and references
+    anchors: bool = True  # run the oracle and the classical peers (a grid runs them once per training data)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,16 +79,15 @@ def problem(run_dir: str, setting: Setting, allowed_targets=()) -> Problem:
     plant = control_lib.Plant(system, dataset.state_basis, dataset.dt, noise_std=noise_std)
     info = {"run_dir": os.path.abspath(run_dir), "system": cfg.system.name, "noise": cfg.noise.name,
             "model": cfg.model.name, "experiment": cfg.experiment, "train_u_max": cfg.system.u_max}
-    return Problem(plant, eval_x[:, 0], reference, controllers(dataset, system, model, cfg, setting.seeds), info, model)
+    found = controllers(dataset, system, model, cfg, setting.seeds, setting.anchors)
+    return Problem(plant, eval_x[:, 0], reference, found, info, model)
 
 
-def controllers(dataset, system, model, cfg, seeds: int | None) -> dict:
-    """The predictors of the study, by name (see the module docstring)."""
+def controllers(dataset, system, model, cfg, seeds: int | None, anchors: bool = True) -> dict:
+    """The predictors of the study, by name (see the module docstring); without the oracle and the
+    classical peers unless `anchors`."""
     Q = dataset.state_basis
-    fitted = {name: peers.PEERS[name](dataset.y_train, dataset.u_train, extra=dataset.extra_train)
-              for name in ("edmdc", "bilinear_edmd")}
-    out = {"oracle": control_lib.oracle_predictor(system, Q, dataset.dt),
-           **{name: control_lib.peer_predictor(m, Q) for name, m in fitted.items()}}
+    out = anchor_controllers(dataset, system) if anchors else {}
     per_seed = control_lib.learned_predictor(model, Q)
     if seeds is not None:
         per_seed = dataclasses.replace(per_seed, params=jax.tree.map(lambda a: a[:seeds], per_seed.params),
@@ -96,6 +96,16 @@ def controllers(dataset, system, model, cfg, seeds: int | None) -> dict:
     if cfg.model.ensemble != "none":
         out[f"{cfg.model.name}_{cfg.model.ensemble}"] = control_lib.learned_predictor(model, Q, str(cfg.model.ensemble))
     return out
+
+
+def anchor_controllers(dataset, system) -> dict:
+    """The oracle and the classical Koopman MPCs, fitted on the training data: the same for every
+    run trained on that data."""
+    Q = dataset.state_basis
+    fitted = {name: peers.PEERS[name](dataset.y_train, dataset.u_train, extra=dataset.extra_train)
+              for name in ("edmdc", "bilinear_edmd")}
+    return {"oracle": control_lib.oracle_predictor(system, Q, dataset.dt),
+            **{name: control_lib.peer_predictor(m, Q) for name, m in fitted.items()}}
 
 
 def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
@@ -112,7 +122,7 @@ def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
     for name, predictor in prob.controllers.items():
         trajectories[name], methods[name] = run_controller(setting, prob, predictor, free_error)
     return {"run": prob.info, "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
-            "snr_db": setting.snr_db, "split": str(setting.split), "num_ics": int(prob.x0.shape[0]), "steps": steps,
+            "snr_db": setting.snr_db, "split": str(setting.split), "anchors": setting.anchors, "num_ics": int(prob.x0.shape[0]), "steps": steps,
             "methods": methods, "wall_s": time.perf_counter() - t0,
             "backend": jax.default_backend()}, trajectories, prob.reference
 

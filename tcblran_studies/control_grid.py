@@ -7,6 +7,7 @@ Layout: `OUT/<regime>/runs/<run>` (trained by `experiments.reproduce`), `OUT/<re
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import os
@@ -21,6 +22,7 @@ from tcblran_studies.tables import fmt, markdown_table
 
 REGIMES = ("paper", "control_data")  # `control_data` is conf/experiment/control_data.yaml
 TASKS = ("track", "regulate")
+DATA_SECTIONS = ("system", "noise", "data")  # the recorded config's sections that make the training data
 CONTROLLERS = ("oracle", "edmdc", "bilinear_edmd", *MODELS, "tcblran_plus_median")
 
 
@@ -39,12 +41,19 @@ def study_dir(out: str, regime: str, run_dir: str, task: str) -> str:
 
 
 def run_studies(out: str, regime: str, task: str, run_dirs_: list[str], make_setting, log=print) -> None:
-    """Study each run on `task` (in this process: runs of one shape share compiled loops)."""
+    """Study each run on `task` (in this process: runs of one shape share compiled loops). The
+    oracle and the classical peers depend only on the training data, so they run in the first
+    study of each group of runs trained on the same data, not in every one."""
+    anchored = set()
     for run_dir in run_dirs_:
+        cfg = read_results(run_dir)["config"]
+        data = json.dumps([cfg[k] for k in DATA_SECTIONS], sort_keys=True)
+        first = data not in anchored
+        anchored.add(data)
         target = study_dir(out, regime, run_dir, task)
         if os.path.isfile(os.path.join(target, control_report.RESULTS)):
             continue
-        setting = make_setting(task, float(read_results(run_dir)["config"]["system"]["u_max"]))
+        setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=first)
         results, trajectories, reference = study_lib.study(run_dir, setting)
         results["regime"] = regime
         control_report.write_study(target, results, trajectories, reference)
@@ -53,7 +62,7 @@ def run_studies(out: str, regime: str, task: str, run_dirs_: list[str], make_set
 
 def summary(out: str) -> dict:
     """Every study under `out`, as rows `(regime, system, noise, task) -> controller -> scores`
-    (the anchors are the same in each run of a setting: taken from the first)."""
+    (the anchors, the same for each run of a setting, from the study that ran them)."""
     rows = {}
     for path in sorted(glob.glob(os.path.join(out, "*", "control", "*", control_report.RESULTS))):
         with open(path) as f:

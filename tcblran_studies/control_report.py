@@ -40,7 +40,9 @@ def table(results: dict) -> str:
     title = (f"{results['task']} | {run['system']} {run['noise']} | model {run['model']} | data "
              f"{run['experiment'] or 'paper'} | H={results['mpc']['horizon']} | |u| <= {results['mpc']['u_max']:g} | "
              f"{results['num_ics']} initial states x {results['steps']} steps")
-    return f"### {title}\n\n" + markdown_table(HEADER, method_rows(results)) + "\n"
+    note = "" if results.get("anchors", True) else ("\nThe oracle and the classical peers ran in the grid's study of "
+                                                      "the first run trained on the same data.\n")
+    return f"### {title}\n\n" + markdown_table(HEADER, method_rows(results)) + "\n" + note
 
 
 def write_study(out_dir: str, results: dict, trajectories: dict, reference: np.ndarray) -> list[str]:

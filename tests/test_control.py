@@ -52,6 +52,20 @@ def test_oracle_tracks_the_reference_to_near_zero_error(pendulum):
     assert np.all(error < 0.02 * free) and np.all(error < 1e-3)
 
 
+def test_measurement_noise_reaches_the_controller_and_scales_its_inputs(pendulum):
+    """At rest on a zero reference the clean loop applies u = 0; with measurement noise it reacts to
+    the noise (its own draws per initial state), and in this linear regime its inputs scale with
+    `noise_std` (the same draws)."""
+    system, Q, _ = pendulum
+    x0, reference = np.zeros((2, 2)), np.zeros((2, 11, 2))
+    oracle, mpc = control.oracle_predictor(system, Q, DT), MPC(horizon=5)
+    u = {s: control.closed_loop(mpc, oracle, control.Plant(system, Q, DT, noise_std=s), x0, reference).u
+         for s in (0.0, 1e-4, 2e-4)}
+    assert np.abs(u[0.0]).max() < 1e-12
+    assert np.abs(u[1e-4]).min() > 0 and not np.allclose(u[1e-4][0], u[1e-4][1])
+    np.testing.assert_allclose(u[2e-4], 2 * u[1e-4], rtol=1e-4)
+
+
 def _biased_states(static, p, y, u):
     """The wrapped predictor's states, off by the constant `p["bias"]` in every state."""
     forward, inner = static

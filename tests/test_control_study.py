@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import shutil
 
 import numpy as np
 import pytest
@@ -59,13 +60,20 @@ def test_the_study_scores_every_controller_and_writes_its_files(run_dir, tmp_pat
 @pytest.mark.slow
 def test_the_grid_summary_reads_the_studies(run_dir, tmp_path):
     out = os.path.dirname(os.path.dirname(os.path.dirname(run_dir)))
-    runs = control_grid.run_dirs(out, "paper", ["pendulum"], ["clean"])
     make = lambda task, u_max: command.setting(OmegaConf.to_object(OmegaConf.merge(  # noqa: E731
         OmegaConf.structured(command.ControlSettings), {"task": task, "num_ics": 2, "steps": 3, "seeds": 1,
                                                         "horizon": 2})), u_max)
+    shutil.copytree(run_dir, run_dir + "_copy")  # a second run trained on the same data
+    runs = control_grid.run_dirs(out, "paper", ["pendulum"], ["clean"])
     control_grid.run_studies(out, "paper", "regulate", runs, make, log=lambda _: None)
+    methods = [set(json.loads(pathlib.Path(control_grid.study_dir(out, "paper", r, "regulate"), control_report.RESULTS)
+                              .read_text())["methods"]) for r in runs]
+    assert {"oracle", "edmdc", "bilinear_edmd"} <= methods[0] and not methods[1] & {"oracle", "edmdc", "bilinear_edmd"}
+    assert "the first run trained on the same data" in pathlib.Path(
+        control_grid.study_dir(out, "paper", runs[1], "regulate"), control_report.TABLE).read_text()
     doc = control_grid.write_summary(out, "test", 1.0)
     assert list(doc["settings"]) == ["paper/pendulum/clean/regulate"]
+    assert set(doc["settings"]["paper/pendulum/clean/regulate"]["methods"]) == methods[0]  # the anchors, once
     assert "| paper | regulate | pendulum | clean |" in pathlib.Path(out, "control_summary.md").read_text()
 
 

@@ -40,7 +40,7 @@ class MPC:
     tracking_weight: float = 1.0
     effort_weight: float = 1e-4
     rate_weight: float = 1e-4
-    iterations: int = 3  # Gauss-Newton (sqp) or Levenberg-Marquardt (lm) steps per control interval
+    iterations: int = 1  # Gauss-Newton (sqp) or Levenberg-Marquardt (lm) steps per interval (docs/control.md, §6)
     solver: Solver = Solver.sqp
     qp_iterations: int = 30  # interior-point iterations per QP (sqp)
     disturbance_gain: float = 0.0  # offset-free MPC: weight of each one-step prediction error (0: off)

@@ -214,8 +214,3 @@ def rebuild_dataset(results: dict, split: str | None = None, allowed_targets=())
     return build_dataset(cfg, split)
 
 
-def load_run(run_dir: str):
-    """A finished run's `(spec, stacked params, scaler, results)`: the pieces of `loading.load_run`'s model."""
-    results = loading_lib.read_results(run_dir)
-    model = loading_lib.from_run(run_dir, results)
-    return model.spec, model.params, model.scaler, results

@@ -16,6 +16,7 @@ import numpy as np
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import run as run_lib
+from tcblran_jax.loading import from_run, read_results
 from tcblran_studies.grid import NOISES, SYSTEMS
 from tcblran_studies.tables import fmt, markdown_table, mean_median
 
@@ -57,7 +58,9 @@ def _score(errors: np.ndarray) -> dict:
 
 def ablate_run(run_dir: str, allowed_targets=()) -> dict:
     """Validation scores of every option for one run, the chosen option, and its test score."""
-    spec, params, _, results = run_lib.load_run(run_dir)
+    results = read_results(run_dir)
+    model = from_run(run_dir, results)
+    spec, params = model.spec, model.params
     diverged = diverged_seeds(results)
     validation = run_lib.rebuild_dataset(results, "validation", allowed_targets)
     options = {}

@@ -21,6 +21,7 @@ import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import run as run_lib
+from tcblran_jax.loading import from_run, read_results
 from tcblran_studies import ablation, report
 from tcblran_studies.grid import MODELS, PAPER_MODELS
 from tcblran_studies.tables import fmt, markdown_table
@@ -50,7 +51,9 @@ def collect(grid_dirs) -> dict:
 
 def validation_scores(run_dir: str, allowed_targets=()) -> dict:
     """Validation medians of the paper rollout per seed (`none`) and of the seed-median ensemble."""
-    spec, params, _, results = run_lib.load_run(run_dir)
+    results = read_results(run_dir)
+    model = from_run(run_dir, results)
+    spec, params = model.spec, model.params
     diverged = ablation.diverged_seeds(results)
     val = run_lib.rebuild_dataset(results, "validation", allowed_targets)
     y_hat = ablation.predict_split(spec, params, val, reencode_every=None)

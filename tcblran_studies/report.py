@@ -11,6 +11,7 @@ import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import run as run_lib
+from tcblran_jax.loading import load_run
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 from tcblran_studies.machine import cpu_model
 from tcblran_studies.tables import fmt, markdown_table, mean_median
@@ -143,8 +144,8 @@ def _trajectory_figure(runs: dict, system: str, fig_dir: str, allowed_targets=()
     basis = dataset.state_basis
     preds = {}
     for model, r in chosen:
-        spec, params, scaler, _ = run_lib.load_run(r["run_dir"])
-        y_hat = eval_lib.predict(spec, params, scaler, dataset.eval_y[:1, 0], dataset.eval_u[:1],
+        m = load_run(r["run_dir"])
+        y_hat = eval_lib.predict(m.spec, m.params, m.scaler, dataset.eval_y[:1, 0], dataset.eval_u[:1],
                                  reencode_every=r["config"]["model"]["reencode_every"])
         kept = [s for s in range(y_hat.shape[0]) if not r["evaluation"]["per_seed"][s]["diverged"]] or [0]
         preds[f"{model} (seed median)"] = np.median(y_hat[kept, 0], axis=0) @ basis

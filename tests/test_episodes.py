@@ -14,6 +14,7 @@ import pytest
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import loading
 from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import files as files_lib
 from tcblran_jax import inference
@@ -230,9 +231,9 @@ def test_end_to_end_on_a_three_episode_file(tmp_path):
     assert all(np.isfinite(s["mean"]) for s in results["evaluation"]["per_seed"])
     out = inference.run({"run_dir": str(tmp_path / "run"), "input": path, "output": str(tmp_path / "pred.npz")})
     assert out["y"].shape == (2, 3, 40, 2)  # seeds, episodes, each from its first sample under its inputs
-    spec, params, scaler, _ = run_lib.load_run(str(tmp_path / "run"))
+    model = loading.load_run(str(tmp_path / "run"))
     stacked = _stacked(eps)
-    np.testing.assert_array_equal(out["y"], eval_lib.predict(spec, params, scaler, stacked["y"][:, 0], stacked["u"]))
+    np.testing.assert_array_equal(out["y"], eval_lib.predict(model.spec, model.params, model.scaler, stacked["y"][:, 0], stacked["u"]))
 
 
 def test_a_folder_is_fingerprinted_by_its_files(tmp_path):

@@ -189,11 +189,10 @@ def test_loading_reads_no_optimiser_state(run_dir, monkeypatch):
 
     monkeypatch.setattr(ckpt_lib.Checkpoints, "restore", refuse)
     model = loading.load_run(run_dir)
-    spec, params, scaler, results = run_lib.load_run(run_dir)
-    assert spec == model.spec and results["config"] == model.config
-    np.testing.assert_array_equal(scaler.span, model.span)
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(model.params)):
-        np.testing.assert_array_equal(a, b)
+    results = loading.read_results(run_dir)
+    assert results["config"] == model.config
+    np.testing.assert_array_equal(model.span, results["data"]["scaler"]["span"])
+    assert {leaf.shape[0] for leaf in jax.tree.leaves(model.params)} == {results["config"]["train"]["seeds"]}
 
 
 def test_loading_imports_no_training_code(run_dir):

@@ -8,6 +8,7 @@ import pytest
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
+from tcblran_jax import loading
 from tcblran_jax import run as run_lib
 from tcblran_jax.systems import random_control, simulate, vdp
 
@@ -123,9 +124,9 @@ def test_data_seed_report_reads_the_grid(grid, tmp_path):
     results = json.loads((grid / "runs" / "pendulum_20db_tcblran" / "results.json").read_text())
     assert row["test"]["mean"] == results["evaluation"]["summary"]["mean"]
     # the validation median, recomputed here from the run's own predictions on the validation split
-    spec, params, scaler, _ = run_lib.load_run(str(grid / "runs" / "pendulum_20db_tcblran"))
+    model = loading.load_run(str(grid / "runs" / "pendulum_20db_tcblran"))
     val = run_lib.build_dataset(config_lib.to_config(results["config"]), split="validation")
-    y_hat = eval_lib.predict(spec, params, scaler, val.eval_y[:, 0], val.eval_u)
+    y_hat = eval_lib.predict(model.spec, model.params, model.scaler, val.eval_y[:, 0], val.eval_u)
     errors, _ = eval_lib.trajectory_errors(y_hat, val.eval_y[None], val.state_basis)
     kept = ~np.array([s["diverged"] for s in results["evaluation"]["per_seed"]])
     np.testing.assert_allclose(row["validation"]["none"], np.median(errors[kept]), rtol=1e-6)

@@ -2,65 +2,95 @@
 and at 20 dB, in the paper's data regime and the control regime (`+experiment=control_data`), then
 run `experiments.control`'s study on each run for both tasks, and write one summary:
 
-    python -m experiments.control_grid --out results/control [control.num_ics=10 ...]
+    python -m experiments.control_grid out=results/control [control.seeds=3 train=false ...]
 
-Everything resumes: trained runs and finished studies are reused. `control.*` overrides are
-those of `experiments.control`; any other override goes to the training sweep.
+Everything resumes: trained runs and finished studies are reused. `control.*` values are those of
+`experiments.control`; `train_overrides=[...]` go to the training sweep (`experiments.reproduce`).
 """
 
-import experiments  # noqa: F401
+import experiments  # noqa: F401  (host devices, before JAX starts)
 
-import argparse
+import dataclasses
 import pathlib
 import shlex
 import subprocess
 import sys
 import time
 
+import hydra
+from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from experiments.control import ControlSettings, setting
+from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
 from tcblran_studies import control_grid
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 
-
-def settings_maker(overrides: list[str]):
-    """`make(task, train_u_max)`: the study setting of a task from the `control.*` overrides."""
-    base = OmegaConf.merge(OmegaConf.structured(ControlSettings),
-                           OmegaConf.from_dotlist([o.removeprefix("control.") for o in overrides]))
-    return lambda task, u_max: setting(OmegaConf.to_object(OmegaConf.merge(base, {"task": task})), u_max)
+_CHOICES = {"systems": SYSTEMS, "noises": NOISES, "regimes": control_grid.REGIMES, "tasks": control_grid.TASKS}
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="results/control")
-    parser.add_argument("--systems", default=",".join(SYSTEMS))
-    parser.add_argument("--noises", default=",".join(NOISES))
-    parser.add_argument("--regimes", default=",".join(control_grid.REGIMES))
-    parser.add_argument("--tasks", default=",".join(control_grid.TASKS))
-    parser.add_argument("--no-train", action="store_true", help="only study runs that are already trained")
-    args, overrides = parser.parse_known_args(argv)
-    command = "python -m experiments.control_grid " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
-    control_overrides = [o for o in overrides if o.startswith("control.")]
-    train_overrides = [o for o in overrides if not o.startswith("control.")]
-    make_setting = settings_maker(control_overrides)
+@dataclasses.dataclass
+class ControlGridConfig:
+    out: str = "results/control"  # OUT/<regime>/runs (training), OUT/<regime>/control (studies), the summary
+    systems: list[str] = dataclasses.field(default_factory=lambda: list(SYSTEMS))
+    noises: list[str] = dataclasses.field(default_factory=lambda: list(NOISES))
+    regimes: list[str] = dataclasses.field(default_factory=lambda: list(control_grid.REGIMES))
+    tasks: list[str] = dataclasses.field(default_factory=lambda: list(control_grid.TASKS))
+    train: bool = True  # false: study only the runs that are already trained
+    train_overrides: list[str] = dataclasses.field(default_factory=list)  # for experiments.reproduce
+    control: ControlSettings = dataclasses.field(default_factory=ControlSettings)
+    debug: bool = False
+
+
+ConfigStore.instance().store(name="control_grid_schema", node=ControlGridConfig)
+
+
+def check_choices(cfg) -> None:
+    """Refuse an unknown system, noise level, regime or task in one line."""
+    for name, allowed in _CHOICES.items():
+        unknown = [v for v in cfg[name] if v not in allowed]
+        if unknown or not cfg[name]:
+            raise ConfigError(f"{name}={list(cfg[name])}: expected one or more of {list(allowed)}")
+
+
+def settings_maker(control: ControlSettings):
+    """`make(task, train_u_max)`: the study setting of a task from the command's `control` section."""
+    return lambda task, u_max: setting(dataclasses.replace(control, task=task), u_max)
+
+
+def train(cfg, regime: str) -> None:
+    """Train (or resume) the regime's runs with `experiments.reproduce`."""
+    extra = [] if regime == "paper" else [f"+experiment={regime}"]
+    rc = subprocess.call([sys.executable, "-m", "experiments.reproduce", "--out", f"{cfg.out}/{regime}",
+                          f"--systems={','.join(cfg.systems)}", f"--noises={','.join(cfg.noises)}",
+                          f"--models={','.join(MODELS)}", *extra, *cfg.train_overrides])
+    if rc != 0:
+        print(f"error: training the {regime} regime failed with exit status {rc}", file=sys.stderr)
+        sys.exit(rc)
+
+
+def run(cfg) -> str:
+    """The command: train what is missing, study every run, write the summary; its Markdown."""
+    check_choices(cfg)
+    make_setting = settings_maker(OmegaConf.to_object(cfg.control))
+    command = "python -m experiments.control_grid " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     t0 = time.perf_counter()
-    for regime in args.regimes.split(","):
-        if not args.no_train:
-            extra = [] if regime == "paper" else [f"+experiment={regime}"]
-            rc = subprocess.call([sys.executable, "-m", "experiments.reproduce", "--out", f"{args.out}/{regime}",
-                                  f"--systems={args.systems}", f"--noises={args.noises}", f"--models={','.join(MODELS)}",
-                                  *extra, *train_overrides])
-            if rc != 0:
-                print(f"error: training the {regime} regime failed with exit status {rc}", file=sys.stderr)
-                return rc
-        runs = control_grid.run_dirs(args.out, regime, args.systems.split(","), args.noises.split(","))
-        for task in args.tasks.split(","):
-            control_grid.run_studies(args.out, regime, task, runs, make_setting)
-    control_grid.write_summary(args.out, command, time.perf_counter() - t0)
-    print(pathlib.Path(args.out, "control_summary.md").read_text())
-    return 0
+    for regime in cfg.regimes:
+        if cfg.train:
+            train(cfg, regime)
+        runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises))
+        for task in cfg.tasks:
+            control_grid.run_studies(cfg.out, regime, task, runs, make_setting)
+    control_grid.write_summary(cfg.out, command, time.perf_counter() - t0)
+    return pathlib.Path(cfg.out, "control_summary.md").read_text()
+
+
+@hydra.main(config_path="conf_tools", config_name="control_grid", version_base="1.3")
+@refuse_bad_input
+def main(cfg) -> None:
+    print(run(cfg))
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -13,6 +13,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from experiments import control as command
+from experiments import control_grid as grid_command
 from experiments import control_iterations as iterations_command
 from tcblran_jax import config as config_lib
 from tcblran_jax import run as run_lib
@@ -60,9 +61,7 @@ def test_the_study_scores_every_controller_and_writes_its_files(run_dir, tmp_pat
 @pytest.mark.slow
 def test_the_grid_summary_reads_the_studies(run_dir, tmp_path):
     out = os.path.dirname(os.path.dirname(os.path.dirname(run_dir)))
-    make = lambda task, u_max: command.setting(OmegaConf.to_object(OmegaConf.merge(  # noqa: E731
-        OmegaConf.structured(command.ControlSettings), {"task": task, "num_ics": 2, "steps": 3, "seeds": 1,
-                                                        "horizon": 2})), u_max)
+    make = grid_command.settings_maker(command.ControlSettings(num_ics=2, steps=3, seeds=1, horizon=2))
     shutil.copytree(run_dir, run_dir + "_copy")  # a second run trained on the same data
     runs = control_grid.run_dirs(out, "paper", ["pendulum"], ["clean"])
     control_grid.run_studies(out, "paper", "regulate", runs, make, log=lambda _: None)
@@ -75,6 +74,26 @@ def test_the_grid_summary_reads_the_studies(run_dir, tmp_path):
     assert list(doc["settings"]) == ["paper/pendulum/clean/regulate"]
     assert set(doc["settings"]["paper/pendulum/clean/regulate"]["methods"]) == methods[0]  # the anchors, once
     assert "| paper | regulate | pendulum | clean |" in pathlib.Path(out, "control_summary.md").read_text()
+
+
+def test_the_grid_command_passes_its_control_section_to_every_study():
+    make = grid_command.settings_maker(command.ControlSettings(horizon=7, seeds=2, disturbance_gain=1.0))
+    s = make("regulate", 0.5)
+    assert (s.task, s.mpc.horizon, s.mpc.u_max, s.mpc.disturbance_gain, s.seeds) == (Task.regulate, 7, 0.5, 1.0, 2)
+
+
+def test_the_grid_command_without_training_summarises_what_it_finds(tmp_path):
+    cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig),
+                          {"out": str(tmp_path), "train": False, "systems": ["pendulum"]})
+    text = grid_command.run(cfg)
+    assert "| regime | task |" in text and json.loads((tmp_path / "control_summary.json").read_text())["settings"] == {}
+
+
+@pytest.mark.parametrize("field, value", [("systems", ["pendulm"]), ("tasks", ["steer"]), ("regimes", [])])
+def test_the_grid_command_refuses_unknown_choices(field, value):
+    cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig), {field: value, "train": False})
+    with pytest.raises(ConfigError, match=f"{field}="):
+        grid_command.run(cfg)
 
 
 @pytest.mark.parametrize("field, value, message", [("num_ics", 0, "control.num_ics=0"), ("steps", -1, "control.steps=-1")])

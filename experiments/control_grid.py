@@ -74,6 +74,7 @@ def run(cfg) -> str:
     """The command: train what is missing, study every run, write the summary; its Markdown."""
     check_choices(cfg)
     make_setting = settings_maker(OmegaConf.to_object(cfg.control))
+    make_setting(control_grid.TASKS[0], 1.0)  # bad control values are refused before any training
     command = "python -m experiments.control_grid " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     t0 = time.perf_counter()
     for regime in cfg.regimes:

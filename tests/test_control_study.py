@@ -89,10 +89,12 @@ def test_the_grid_command_without_training_summarises_what_it_finds(tmp_path):
     assert "| regime | task |" in text and json.loads((tmp_path / "control_summary.json").read_text())["settings"] == {}
 
 
-@pytest.mark.parametrize("field, value", [("systems", ["pendulm"]), ("tasks", ["steer"]), ("regimes", [])])
-def test_the_grid_command_refuses_unknown_choices(field, value):
-    cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig), {field: value, "train": False})
-    with pytest.raises(ConfigError, match=f"{field}="):
+@pytest.mark.parametrize("field, value, message", [("systems", ["pendulm"], "systems="), ("tasks", ["steer"], "tasks="),
+                                               ("regimes", [], "regimes="), ("control", {"horizon": 0}, "control.horizon=0")])
+def test_the_grid_command_refuses_bad_arguments_before_training(field, value, message, monkeypatch):
+    monkeypatch.setattr(grid_command, "train", lambda *a: pytest.fail("trained before refusing"))
+    cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig), {field: value})
+    with pytest.raises(ConfigError, match=message):
         grid_command.run(cfg)
 
 

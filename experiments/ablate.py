@@ -1,40 +1,45 @@
 """Choose evaluation-time options on validation data, then score them once on the test set:
 
-    python -m experiments.ablate [--out results] [--compare NAME=DIR ...]
+    python -m experiments.ablate [out=results] [compare={NAME:DIR,...}] [allow_target=[MODULE.FACTORY]]
 
-Reads the finished grid in `results/runs/` (from `experiments.reproduce`) and writes
-`results/ablation.json` and `results/ablation.md`. `--compare` adds, on validation data only, grids
-retrained with a training option (each already ablated with `--out DIR`), e.g.
-`python -m experiments.reproduce --out results/option_stab --models tcblran +experiment=stab`.
+Reads the finished grid in `OUT/runs/` (from `experiments.reproduce`) and writes `OUT/ablation.json`
+and `OUT/ablation.md`. `compare` adds, on validation data only, grids retrained with a training
+option (each already ablated with `out=DIR`), e.g. one from
+`python -m experiments.reproduce hydra.sweep.dir=results/option_stab/runs model=tcblran +experiment=stab`.
 """
 
 import experiments  # noqa: F401
 
-import argparse
+import dataclasses
 import os
-import sys
+
+import hydra
+from hydra.core.config_store import ConfigStore
 
 from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
 from tcblran_studies import ablation, report
 
 
+@dataclasses.dataclass
+class AblateConfig:
+    out: str = "results"  # a grid folder of experiments.reproduce (with runs/)
+    compare: dict[str, str] = dataclasses.field(default_factory=dict)  # NAME: DIR of option grids, on validation
+    allow_target: list[str] = dataclasses.field(default_factory=list)  # system._target_s the runs may import
+    debug: bool = False
+
+
+ConfigStore.instance().store(name="ablate_schema", node=AblateConfig)
+
+
+@hydra.main(config_path="conf_tools", config_name="ablate", version_base="1.3")
 @refuse_bad_input
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="results")
-    parser.add_argument("--compare", nargs="*", default=[], metavar="NAME=DIR",
-                        help="also compare retrained option grids (each ablated first) on validation")
-    parser.add_argument("--allow-target", action="append", default=[], metavar="MODULE.FACTORY",
-                        help="a system._target_ the runs may name that this command may import (code it runs)")
-    args = parser.parse_args(argv)
-    runs = report.load_runs(os.path.join(args.out, "runs"))
+def main(cfg) -> None:
+    runs = report.load_runs(os.path.join(cfg.out, "runs"))
     if not runs:
-        print(f"error: no finished runs in {args.out}/runs; run experiments.reproduce first", file=sys.stderr)
-        return 2
-    compare = dict(item.partition("=")[::2] for item in args.compare)
-    print(ablation.write_report(args.out, runs, compare, allowed_targets=tuple(args.allow_target)))
-    return 0
+        raise ConfigError(f"out={cfg.out}: no finished runs in {cfg.out}/runs; run experiments.reproduce first")
+    print(ablation.write_report(cfg.out, runs, dict(cfg.compare), allowed_targets=tuple(cfg.allow_target)))
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -1,11 +1,12 @@
-"""Benchmark training and the paper grid: `python -m experiments.benchmark [--quick] [--json PATH]`.
+"""Benchmark training and the paper grid: `python -m experiments.benchmark [quick=true] [json=PATH]`.
 
 Step times (vmapped seeds vs a loop of single-seed programs), compile, data simulation, the real
-training loop, the projected (and with `--measure-grid` the measured) paper grid, memory, the
-default run's start-up, and (with `--torch-python`) the same step in PyTorch. Compile times are
-cold: the persistent compilation cache is off for this process and the subprocesses it starts,
-except the start-up probe, which measures a warm start on purpose.
-This file is intentionally kept short: all logic lives in `tcblran_bench.benchmark`.
+training loop, the projected (and with `measure_grid=true` the measured) paper grid, memory, the
+default run's start-up, and (with `torch_python=PYTHON`) the same step in PyTorch. Compile times
+are cold: the persistent compilation cache is off for this process and the subprocesses it
+starts, except the start-up probe, which measures a warm start on purpose. Every argument is a
+field of `tcblran_bench.benchmark.BenchmarkConfig`; `'overrides=["train.seeds=4"]'` applies
+Hydra overrides to every setting. All logic lives in `tcblran_bench.benchmark`.
 """
 
 import os
@@ -14,9 +15,20 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = ""  # before `experiments` turns the c
 
 import experiments  # noqa: E402,F401  (host devices, before JAX starts)
 
-import sys  # noqa: E402
+import hydra  # noqa: E402
+from hydra.core.config_store import ConfigStore  # noqa: E402
 
 from tcblran_bench import benchmark  # noqa: E402
+from tcblran_jax.cli import refuse_bad_input  # noqa: E402
+
+ConfigStore.instance().store(name="benchmark_schema", node=benchmark.BenchmarkConfig)
+
+
+@hydra.main(config_path="conf_tools", config_name="benchmark", version_base="1.3")
+@refuse_bad_input
+def main(cfg) -> None:
+    benchmark.write(benchmark.run(cfg), cfg.json)
+
 
 if __name__ == "__main__":
-    sys.exit(benchmark.main())
+    main()

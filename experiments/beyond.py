@@ -1,6 +1,6 @@
 """Every number of `docs/results.md`, in one command:
 
-    python -m experiments.beyond [--dry-run]
+    python -m experiments.beyond [dry_run=true]
 
 Runs, in order, the grids and reports below (each `experiments.reproduce` reuses finished runs,
 so a rerun only re-evaluates them): the paper's grid, the evaluation-time ablation on validation
@@ -12,16 +12,19 @@ VdP, whose paper length is 2400 steps, data seeds 0-2), the consistency term swi
 (`conf/experiment/NAME.yaml`), so its runs record which variant they are.
 """
 
-import argparse
+import dataclasses
 import shlex
 import subprocess
 import sys
+
+import hydra
+from hydra.core.config_store import ConfigStore
 
 from tcblran_studies.grid import MODELS
 
 DATA_SEEDS = (0, 1, 2)
 REPRODUCE, ABLATE = "experiments.reproduce", "experiments.ablate"
-PENDULUM_DUFFING, VDP = ("--systems", "pendulum,duffing"), ("--systems", "vdp")
+PENDULUM_DUFFING, VDP = ("system=pendulum,duffing",), ("system=vdp",)
 # The named variants (conf/experiment/NAME.yaml) over data seeds: (name, systems, model, data seeds),
 # each grid in results/option_NAME/seedS.
 VARIANTS = (
@@ -35,7 +38,12 @@ VARIANTS = (
 
 def option_grid(name: str, out: str, *options: str, models: str = "tcblran") -> list[str]:
     """`experiments.reproduce` of the variant `name` into `out`."""
-    return [REPRODUCE, "--out", out, *options, "--models", models, f"+experiment={name}"]
+    return [*reproduce(out, models), *options, f"+experiment={name}"]
+
+
+def reproduce(out: str, models: str) -> list[str]:
+    """`experiments.reproduce` of `models` (a comma list) into the grid folder `out`."""
+    return [REPRODUCE, f"hydra.sweep.dir={out}/runs", f"model={models}"]
 
 
 def paper_steps() -> list[list[str]]:
@@ -44,11 +52,11 @@ def paper_steps() -> list[list[str]]:
         [REPRODUCE],
         [ABLATE],
         option_grid("stab", "results/option_stab"),
-        [ABLATE, "--out", "results/option_stab"],
+        [ABLATE, "out=results/option_stab"],
         option_grid("steps2400", "results/option_steps2400", *PENDULUM_DUFFING),
-        [ABLATE, "--out", "results/option_steps2400"],
-        [ABLATE, "--compare", "steps2400=results/option_steps2400", "stab=results/option_stab"],
-        [REPRODUCE, "--out", "results/tcblran_plus", "--models", "tcblran_plus"],
+        [ABLATE, "out=results/option_steps2400"],
+        [ABLATE, "compare={steps2400:results/option_steps2400,stab:results/option_stab}"],
+        reproduce("results/tcblran_plus", "tcblran_plus"),
     ]
 
 
@@ -58,29 +66,33 @@ def commands() -> list[list[str]]:
     grids = ["results", "results/tcblran_plus", "results/option_steps2400"]
     for s in DATA_SEEDS[1:]:
         out = f"results/data_seed{s}"
-        steps += [[REPRODUCE, "--out", out, "--models", ",".join(MODELS), f"data.seed={s}"],
-                  [ABLATE, "--out", out]]
+        steps += [[*reproduce(out, ",".join(MODELS)), f"data.seed={s}"], [ABLATE, f"out={out}"]]
         grids.append(out)
     for name, systems, model, seeds in VARIANTS:
         for s in seeds:
             out = f"results/option_{name}/seed{s}"
             steps.append([*option_grid(name, out, *systems, models=model), f"data.seed={s}"])
             grids.append(out)
-    steps.append(["experiments.data_seeds", "--out", "results/data_seeds", *grids])
+    steps.append(["experiments.data_seeds", "out=results/data_seeds", f"grids=[{','.join(grids)}]"])
     return steps
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dry-run", action="store_true", help="print the commands only")
-    args = parser.parse_args(argv)
+@dataclasses.dataclass
+class BeyondConfig:
+    dry_run: bool = False  # print the commands only
+
+
+ConfigStore.instance().store(name="beyond_schema", node=BeyondConfig)
+
+
+@hydra.main(config_path="conf_tools", config_name="beyond", version_base="1.3")
+def main(cfg) -> None:
     for step in commands():
-        print("+ python -m " + " ".join(shlex.quote(a) for a in step), flush=True)
-        if not args.dry_run and subprocess.call([sys.executable, "-m", *step]) != 0:
-            print(f"error: step failed: python -m {' '.join(step)}", file=sys.stderr)
-            return 1
-    return 0
+        print("+ python -m " + shlex.join(step), flush=True)
+        if not cfg.dry_run and subprocess.call([sys.executable, "-m", *step]) != 0:
+            print(f"error: step failed: python -m {shlex.join(step)}", file=sys.stderr)
+            sys.exit(1)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

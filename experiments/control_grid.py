@@ -62,9 +62,9 @@ def settings_maker(control: ControlSettings):
 def train(cfg, regime: str) -> None:
     """Train (or resume) the regime's runs with `experiments.reproduce`."""
     extra = [] if regime == "paper" else [f"+experiment={regime}"]
-    rc = subprocess.call([sys.executable, "-m", "experiments.reproduce", "--out", f"{cfg.out}/{regime}",
-                          f"--systems={','.join(cfg.systems)}", f"--noises={','.join(cfg.noises)}",
-                          f"--models={','.join(MODELS)}", *extra, *cfg.train_overrides])
+    rc = subprocess.call([sys.executable, "-m", "experiments.reproduce", f"hydra.sweep.dir={cfg.out}/{regime}/runs",
+                          f"system={','.join(cfg.systems)}", f"noise={','.join(cfg.noises)}",
+                          f"model={','.join(MODELS)}", *extra, *cfg.train_overrides])
     if rc != 0:
         print(f"error: training the {regime} regime failed with exit status {rc}", file=sys.stderr)
         sys.exit(rc)

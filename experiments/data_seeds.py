@@ -1,6 +1,6 @@
 """Compare grids over several data seeds, on validation, and report their test scores once:
 
-    python -m experiments.data_seeds --out results/data_seeds GRID [GRID ...]
+    python -m experiments.data_seeds grids=[GRID,...] [out=results/data_seeds] [allow_target=[...]]
 
 Each GRID is a folder from `experiments.reproduce` (with `runs/`); runs are grouped by setting,
 variant and `data.seed`. Writes `OUT.json` and `OUT.md`: the validation medians (what an option
@@ -10,28 +10,35 @@ spread over data seeds, and the training time. Tables mark cells with other than
 
 import experiments  # noqa: F401
 
-import argparse
-import sys
+import dataclasses
+
+import hydra
+from hydra.core.config_store import ConfigStore
 
 from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
 from tcblran_studies import data_seeds
 
 
+@dataclasses.dataclass
+class DataSeedsConfig:
+    grids: list[str] = dataclasses.field(default_factory=list)  # grid folders, each with runs/
+    out: str = "results/data_seeds"  # output path without extension
+    allow_target: list[str] = dataclasses.field(default_factory=list)  # system._target_s the runs may import
+    debug: bool = False
+
+
+ConfigStore.instance().store(name="data_seeds_schema", node=DataSeedsConfig)
+
+
+@hydra.main(config_path="conf_tools", config_name="data_seeds", version_base="1.3")
 @refuse_bad_input
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="results/data_seeds", help="output path without extension")
-    parser.add_argument("grids", nargs="+", help="grid folders, each with runs/")
-    parser.add_argument("--allow-target", action="append", default=[], metavar="MODULE.FACTORY",
-                        help="a system._target_ the runs may name that this command may import (code it runs)")
-    args = parser.parse_args(argv)
-    runs = data_seeds.collect(args.grids)
+def main(cfg) -> None:
+    runs = data_seeds.collect(list(cfg.grids))
     if not runs:
-        print(f"error: no finished runs under {args.grids}", file=sys.stderr)
-        return 2
-    print(data_seeds.write_report(args.out, args.grids, runs, allowed_targets=tuple(args.allow_target)))
-    return 0
+        raise ConfigError(f"grids={list(cfg.grids)}: no finished runs under them (each a folder with runs/)")
+    print(data_seeds.write_report(cfg.out, list(cfg.grids), runs, allowed_targets=tuple(cfg.allow_target)))
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

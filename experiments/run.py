@@ -40,15 +40,17 @@ def share_cores(cfg: config_lib.Config) -> config_lib.Config:
     return dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, devices=devices))
 
 
-@hydra.main(config_path="conf", config_name="config", version_base="1.3")
 @refuse_bad_input
-def main(cfg) -> None:
+def task(cfg) -> None:
+    """Train and evaluate one composed config into Hydra's output folder (also `experiments.reproduce`'s jobs)."""
     typed = share_cores(config_lib.validate(config_lib.to_config(cfg)))
     out_dir = HydraConfig.get().runtime.output_dir  # hydra.run.dir, or the sweep's subdir
     results = run_lib.train_and_evaluate(typed, out_dir)
     if "evaluation" in results:
         plots.run_error_vs_time(results, os.path.join(out_dir, "error_vs_time"))
 
+
+main = hydra.main(config_path="conf", config_name="config", version_base="1.3")(task)
 
 if __name__ == "__main__":
     main()

@@ -1,6 +1,6 @@
 """Benchmarks of the training core and the paper grid: step times, compile, data, evaluation, memory.
 
-`python -m experiments.benchmark [--quick] [--json PATH]` runs `main`. Every number comes from the
+`python -m experiments.benchmark [quick=true] [json=PATH]` runs `run` and `write`. Every number comes from the
 real code paths: settings composed from `conf/` by Hydra, data from `run_lib.build_dataset`,
 the compiled `train.run_chunk` placed and configured as `trainer.train` does (`trainer.plan`,
 `trainer.device_windows`), and `run_lib.train_and_evaluate` itself, with the trainer's own phase
@@ -9,7 +9,6 @@ timings (`timing.json`), for the numbers "inside the real training loop".
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import glob
@@ -21,7 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from typing import Any
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +39,7 @@ from tcblran_jax import run as run_lib
 from tcblran_jax import train as train_lib
 from tcblran_jax import trainer as trainer_lib
 from tcblran_jax import windows as windows_lib
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
 from tcblran_studies.grid import NOISES, PAPER_MODELS, SYSTEMS
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), os.pardir))
@@ -59,7 +58,7 @@ TARGETS = {  # issue 15's targets on a 2-core CPU, float32
     "grid_s": 480.0,  # the full paper grid, wall
     "memory_mb": 2048.0,  # peak host RSS of the 20-seed VdP program
 }
-PARTS = ("real", "grid", "memory", "startup")  # what --skip may leave out
+PARTS = ("real", "grid", "memory", "startup")  # what skip=[...] may leave out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -486,7 +485,7 @@ def torch_reference(python: str, script: str, *args: str) -> dict:
 def measure_grid(overrides) -> dict:
     """Run `python -m experiments.reproduce` into a temporary folder and time it (with its runs' timings)."""
     with tempfile.TemporaryDirectory(prefix="tcblran-grid-") as tmp:
-        command = [sys.executable, "-m", "experiments.reproduce", "--out", tmp, *overrides]
+        command = [sys.executable, "-m", "experiments.reproduce", f"hydra.sweep.dir={tmp}/runs", *overrides]
         with open(os.path.join(tmp, "reproduce.log"), "w") as log:
             proc, wall = timed(subprocess.run, command, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
         paths = sorted(glob.glob(os.path.join(tmp, "runs", "*", run_lib.TIMING)))
@@ -582,55 +581,47 @@ def check_targets(results: dict) -> list[dict]:
 # ---------------------------------------------------------------- entry point
 
 
-def _comma(text: str) -> list[str]:
-    """The non-empty items of a comma list."""
-    return [s.strip() for s in text.split(",") if s.strip()]
+@dataclasses.dataclass
+class BenchmarkConfig:
+    """The command line (`experiments/conf_tools/benchmark.yaml`); None: the plan's default."""
+
+    quick: bool = False  # fewer seeds, steps and epochs: checks the harness
+    settings: list[str] = dataclasses.field(default_factory=lambda: list(SETTINGS))
+    seeds: Optional[list[int]] = None  # seed counts (default 1, 2, 5, 10, 20)
+    batching: Optional[list[str]] = None  # vmap and/or map (default: the real loop's choice)
+    chunk_epochs: Optional[int] = None  # epochs per timed call (default run.log_every)
+    min_steps: Optional[int] = None  # timed steps per measurement at least (default 200)
+    min_calls: Optional[int] = None  # timed calls per measurement at least (default 5)
+    real_epochs: Optional[int] = None  # epochs of the real-loop run (default: the config's)
+    json: Optional[str] = None  # also write every number to this path
+    measure_grid: bool = False  # also run and time experiments.reproduce (long)
+    skip: list[str] = dataclasses.field(default_factory=list)  # parts to leave out, of PARTS
+    torch_python: Optional[str] = None  # a Python with torch (the [bench] extra): also time the PyTorch step
+    torch_reference: Optional[str] = None  # with torch_python: also run this PyTorch reference script
+    overrides: list[str] = dataclasses.field(default_factory=list)  # Hydra overrides of every setting
+    debug: bool = False
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    """The command line; a bad flag exits with a one-line error."""
-    parser = argparse.ArgumentParser(prog="python -m experiments.benchmark", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    add = parser.add_argument
-    add("--quick", action="store_true", help="fewer seeds, steps and epochs: checks the harness")
-    add("--settings", default=",".join(SETTINGS), help=f"comma list of {sorted(SETTINGS)}")
-    add("--seeds", default=None, help="comma list of seed counts (default 1,2,5,10,20)")
-    add("--batching", default=None, help="comma list of vmap, map (default: the real loop's choice)")
-    add("--chunk-epochs", type=int, default=None, help="epochs per timed call (default run.log_every)")
-    add("--min-steps", type=int, default=None, help="timed steps per measurement at least (default 200)")
-    add("--min-calls", type=int, default=None, help="timed calls per measurement at least (default 5)")
-    add("--real-epochs", type=int, default=None, help="epochs of the real-loop run (default: the config's)")
-    add("--json", default=None, metavar="PATH", help="also write every number to PATH")
-    add("--measure-grid", action="store_true", help="also run and time experiments.reproduce (long)")
-    add("--skip", default="", help=f"comma list of parts to skip: {', '.join(PARTS)}")
-    add("--torch-python", default=None, metavar="PYTHON",
-        help="a Python with torch (the [bench] extra, e.g. its own venv): also time the PyTorch step there")
-    add("--torch-reference", default=None, metavar="SCRIPT",
-        help="with --torch-python: also run this PyTorch reference script of the step (prints JSON)")
-    add("overrides", nargs="*", help="Hydra overrides applied to every setting, e.g. train.seeds=4")
-    args = parser.parse_args(argv)
-    if sorted(set(_comma(args.settings)) - set(SETTINGS)) or not _comma(args.settings):
-        parser.error(f"--settings={args.settings!r}; allowed: a comma list of {sorted(SETTINGS)}")
-    seeds = _comma(args.seeds) if args.seeds is not None else ["1"]
-    if not (seeds and all(s.isdigit() and int(s) >= 1 for s in seeds)):
-        parser.error(f"--seeds={args.seeds!r}: a comma list of positive integers, e.g. 1,2,5,10,20")
-    if args.batching is not None and not (_comma(args.batching) and set(_comma(args.batching)) <= {"vmap", "map"}):
-        parser.error(f"--batching={args.batching!r}: a comma list of vmap, map")
-    if set(_comma(args.skip)) - set(PARTS):
-        parser.error(f"--skip={args.skip!r}; allowed: a comma list of {', '.join(PARTS)}")
-    for flag in ("chunk_epochs", "min_steps", "min_calls", "real_epochs"):
-        if getattr(args, flag) is not None and getattr(args, flag) < 1:
-            parser.error(f"--{flag.replace('_', '-')}={getattr(args, flag)} must be >= 1")
-    return args
+def check(cfg) -> None:
+    """Refuse a bad choice in one line."""
+    for name, value, allowed in (("settings", cfg.settings, SETTINGS), ("batching", cfg.batching, ("vmap", "map")),
+                                 ("skip", cfg.skip, PARTS)):
+        if value is not None and (set(value) - set(allowed) or (name != "skip" and not value)):
+            raise ConfigError(f"{name}={list(value)}: expected one or more of {list(allowed)}")
+    if cfg.seeds is not None and not (cfg.seeds and min(cfg.seeds) >= 1):
+        raise ConfigError(f"seeds={list(cfg.seeds)}: positive seed counts, e.g. [1,2,5,10,20]")
+    for name in ("chunk_epochs", "min_steps", "min_calls", "real_epochs"):
+        if cfg[name] is not None and cfg[name] < 1:
+            raise ConfigError(f"{name}={cfg[name]} must be >= 1")
 
 
-def make_plan(args: argparse.Namespace) -> Plan:
+def make_plan(cfg) -> Plan:
     """The measurement plan of the command line."""
-    plan = QUICK if args.quick else Plan()
+    plan = QUICK if cfg.quick else Plan()
     given = {
-        "seeds": tuple(int(s) for s in _comma(args.seeds)) if args.seeds else None,
-        "batchings": tuple(_comma(args.batching)) if args.batching else None,
-        **{k: getattr(args, k) for k in ("chunk_epochs", "min_steps", "min_calls", "real_epochs")},
+        "seeds": tuple(cfg.seeds) if cfg.seeds else None,
+        "batchings": tuple(cfg.batching) if cfg.batching else None,
+        **{k: cfg[k] for k in ("chunk_epochs", "min_steps", "min_calls", "real_epochs")},
     }
     return dataclasses.replace(plan, **{k: v for k, v in given.items() if v is not None})
 
@@ -645,13 +636,14 @@ def stage(results: dict, name: str, what: str):
     print(f"[benchmark] {name}: done in {cpu['wall_s']:.1f} s", file=sys.stderr, flush=True)
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Every measurement the command line asks for, as one JSON-able dict."""
-    plan, skip = make_plan(args), set(_comma(args.skip))
+def run(args) -> dict:
+    """Every measurement the command line (`BenchmarkConfig`) asks for, as one JSON-able dict."""
+    check(args)
+    plan, skip = make_plan(args), set(args.skip)
     results = {"machine": machine_info(), "quick": args.quick, "plan": dataclasses.asdict(plan),
                "overrides": list(args.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "bench": {}}
     settings = {}
-    for name in _comma(args.settings):
+    for name in args.settings:
         cfg = compose([*SETTINGS[name], *args.overrides])
         with stage(results, f"{name}/data", "dataset simulation"):
             settings[name], results["data"][name] = prepare(name, cfg)
@@ -685,15 +677,11 @@ def run(args: argparse.Namespace) -> dict:
     return results
 
 
-@refuse_bad_input
-def main(argv=None) -> int:
-    """Run the benchmark, print the table, and write `--json PATH` if asked."""
-    args = parse_args(argv)
-    results = run(args)
+def write(results: dict, path: str | None) -> None:
+    """Print the table, and write every number to `path` if given."""
     print(format_report(results))
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
+    if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w") as f:
             json.dump(results, f, indent=1)
-        print(f"wrote {args.json}")
-    return 0
+        print(f"wrote {path}")

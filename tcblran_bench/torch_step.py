@@ -1,7 +1,8 @@
 """The tcBLRAN train step in PyTorch, S seeds batched with `bmm`: what the JAX step is compared with.
 
 A standalone script (numpy and torch only, the `[bench]` extra), run by the benchmark in the
-Python given by `--torch-python` so that torch never enters the library's environment:
+Python given by `torch_python=` so that torch never enters the library's environment. That Python
+need not have Hydra, so this one script parses its flags with argparse:
 
     python tcblran_bench/torch_step.py --seeds 1,10 [--obs-dim 64 --hidden 128 ...]
 

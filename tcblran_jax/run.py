@@ -202,7 +202,7 @@ def recorded_config(results: dict, allowed_targets=()) -> config_lib.Config:
     target = cfg.system._target_
     if target is not None and target not in allowed_targets:
         raise config_lib.ConfigError(f"the run names system._target_={target!r}, code this command will not import; "
-                                     f"allow it explicitly if you trust it (--allow-target {target})")
+                                     f"allow it explicitly if you trust it (allow_target=[{target}])")
     return cfg
 
 

@@ -6,11 +6,17 @@ import glob
 import json
 import os
 import platform
+import shlex
+import sys
+import time
 
 import numpy as np
+from hydra.experimental.callback import Callback
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import run as run_lib
+from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.config import ConfigError
 from tcblran_jax.loading import load_run
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 from tcblran_studies.machine import cpu_model
@@ -175,3 +181,31 @@ def write_report(out_dir: str, *, wall_s: float | None = None, command: str = ""
           "seeds that diverged in training are excluded and counted.\n", summary_table(table), ""]
     ckpt_lib.write_atomic(os.path.join(out_dir, "summary.md"), "\n".join(md) + "\n")
     return summary
+
+
+def report_dir(sweep_dir: str) -> str:
+    """The folder a grid's summary goes to: the parent of its sweep folder, which must be `OUT/runs`."""
+    if os.path.basename(os.path.normpath(sweep_dir)) != "runs":
+        raise ConfigError(f"hydra.sweep.dir={sweep_dir}: a grid's runs go in OUT/runs (its summary in OUT)")
+    return os.path.dirname(os.path.normpath(sweep_dir)) or "."
+
+
+class WriteReport(Callback):
+    """`experiments.reproduce`'s Hydra callback: after the sweep, `write_report` of its folder.
+
+    It runs in the process that launched the sweep, for any launcher (joblib, submitit, Ray).
+    """
+
+    @refuse_bad_input
+    def on_multirun_start(self, config, **kwargs) -> None:
+        report_dir(config.hydra.sweep.dir)  # a bad folder is refused before any training
+        self._t0 = time.perf_counter()
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        overrides = list(config.hydra.overrides.task)
+        targets = tuple(o.partition("=")[2] for o in overrides if o.lstrip("+").startswith("system._target_="))
+        out = report_dir(config.hydra.sweep.dir)
+        summary = write_report(out, wall_s=time.perf_counter() - self._t0, allowed_targets=targets,
+                               command=shlex.join(["python", "-m", "experiments.reproduce", *sys.argv[1:]]))
+        print(open(os.path.join(out, "summary.md")).read())
+        print(f"wrote {out}/summary.json, {out}/summary.md and {len(summary['figures'])} figure files")

@@ -54,10 +54,11 @@ def test_the_beyond_command_reports_every_grid_it_trains():
     from experiments import beyond
 
     steps = beyond.commands()
-    trained = {s[s.index("--out") + 1] for s in steps if s[0] == "experiments.reproduce" and "--out" in s}
+    sweep_dirs = [a.removeprefix("hydra.sweep.dir=") for s in steps for a in s if a.startswith("hydra.sweep.dir=")]
+    trained = {d.removesuffix("/runs") for d in sweep_dirs}
     report = steps[-1]
-    assert report[0] == "experiments.data_seeds"
-    grids = set(report[report.index("results/data_seeds") + 1 :])
+    assert report[:2] == ["experiments.data_seeds", "out=results/data_seeds"]
+    grids = set(report[2].removeprefix("grids=[").removesuffix("]").split(","))
     # every grid over data seeds (not the option_stab / steps2400 grids of seed 0) is in the report
     assert {g for g in trained if "data_seed" in g or "traj" in g} | {"results/tcblran_plus"} <= grids
     assert "results" in grids and any("data.seed=2" in s for s in steps)

@@ -5,12 +5,16 @@ import os
 
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
+
+from experiments import CONF_DIR
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import loading
 from tcblran_jax import run as run_lib
 from tcblran_jax.systems import random_control, simulate, vdp
+from tcblran_studies.grid import NOISES, PAPER_MODELS, SYSTEMS
 
 from tests.helpers import SMALL, cli
 
@@ -18,8 +22,8 @@ from tests.helpers import SMALL, cli
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("repro")
-    proc = cli("experiments.reproduce", "--out", str(out), "--systems", "pendulum", "--noises", "clean,20db",
-               *SMALL, "train.epochs=10", timeout=600)
+    proc = cli("experiments.reproduce", f"hydra.sweep.dir={out}/runs", "system=pendulum", *SMALL, "train.epochs=10",
+               timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
 
@@ -45,10 +49,19 @@ def test_reproduce_writes_every_output(grid):
 def test_reproduce_reuses_finished_runs(grid):
     before = {p: os.path.getmtime(grid / "runs" / p / "metrics.jsonl") for p in os.listdir(grid / "runs")
               if (grid / "runs" / p).is_dir()}
-    proc = cli("experiments.reproduce", "--out", str(grid), "--systems", "pendulum", "--noises", "clean",
-               "--models", "tcblran", *SMALL, "train.epochs=10", timeout=600)
+    proc = cli("experiments.reproduce", f"hydra.sweep.dir={grid}/runs", "system=pendulum", "noise=clean",
+               "model=tcblran", *SMALL, "train.epochs=10", timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert os.path.getmtime(grid / "runs" / "pendulum_clean_tcblran" / "metrics.jsonl") == before["pendulum_clean_tcblran"]
+
+
+def test_reproduce_sweeps_the_papers_grid_and_refuses_a_folder_not_named_runs(tmp_path):
+    params = OmegaConf.load(os.path.join(CONF_DIR, "reproduce.yaml")).hydra.sweeper.params
+    assert [set(params[k].split(",")) for k in ("system", "noise", "model")] == [set(SYSTEMS), set(NOISES),
+                                                                                 set(PAPER_MODELS)]
+    proc = cli("experiments.reproduce", f"hydra.sweep.dir={tmp_path}/grid", "system=pendulum", *SMALL)
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0
+    assert "a grid's runs go in OUT/runs" in proc.stderr and not (tmp_path / "grid").exists()
 
 
 def test_predict_round_trips_the_runs_own_test_set(grid, tmp_path):
@@ -100,7 +113,7 @@ def test_from_file_trains_and_evaluates_on_the_files_test_arrays(tmp_path):
 
 
 def test_ablation_chooses_on_validation_only(grid):
-    proc = cli("experiments.ablate", "--out", str(grid))
+    proc = cli("experiments.ablate", f"out={grid}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = json.loads((grid / "ablation.json").read_text())
     assert len(table) == 4
@@ -116,7 +129,7 @@ def test_ablation_chooses_on_validation_only(grid):
 
 def test_data_seed_report_reads_the_grid(grid, tmp_path):
     out = tmp_path / "seeds"
-    proc = cli("experiments.data_seeds", "--out", str(out), str(grid))
+    proc = cli("experiments.data_seeds", f"out={out}", f"grids=[{grid}]")
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = json.loads((tmp_path / "seeds.json").read_text())["table"]
     assert set(table) == {"pendulum/clean", "pendulum/20db"}

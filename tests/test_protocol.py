@@ -6,6 +6,8 @@ import pytest
 
 from tcblran_studies import protocol
 
+from tests.helpers import cli
+
 CELLS = ("clean/paper", "20db/paper", "clean/shifted", "20db/shifted")
 
 
@@ -70,12 +72,12 @@ def test_a_report_never_mixes_two_chosen_configurations(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_command_chooses_reports_and_resumes(tmp_path, monkeypatch, capsys):
-    from experiments import protocol as command
-
+def test_the_command_chooses_reports_and_resumes(tmp_path):
     tiny = ["+debug=small", "train.epochs=2", "train.steps=null", "run.log_every=2", "run.checkpoint_every=2"]
-    argv = ["--out", str(tmp_path), "--systems", "pendulum", "--noises", "clean", *tiny]
-    assert command.main(argv) == 0
+    args = [f"out={tmp_path}", "systems=[pendulum]", "noises=[clean]", f"train_overrides={json.dumps(tiny)}"]
+    proc = cli("experiments.protocol", *args, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "\n$ " in proc.stdout  # it logs every sweep it starts
     result = json.loads((tmp_path / "protocol.json").read_text())
     assert result["select_seeds"] == [0, 1, 2, 3, 4] and result["report_seeds"] == [5, 6, 7, 8, 9]
     assert set(result["selection"]["pendulum"]) == set(protocol.CANDIDATES)
@@ -87,17 +89,18 @@ def test_the_command_chooses_reports_and_resumes(tmp_path, monkeypatch, capsys):
     assert shifted["config"]["system"]["x0"] == [-0.5, 0.3] and shifted["config"]["system"]["u_max"] == 0.1
     selected = json.loads((tmp_path / "select" / "ed" / "paper" / "pendulum_clean_seed0" / "results.json").read_text())
     assert selected["data"]["split"] == "validation" and selected["config"]["model"]["gamma_ed"] == 1.0
-    monkeypatch.setattr(protocol.subprocess, "call", lambda *a, **k: pytest.fail("a finished sweep ran again"))
-    assert command.main(argv) == 0  # everything finished: only the report is rewritten
+    assert result["command"].startswith("python -m experiments.protocol out=")
+    proc = cli("experiments.protocol", *args)  # everything finished: only the report is rewritten
+    assert proc.returncode == 0 and "\n$ " not in "\n" + proc.stdout, proc.stderr[-3000:]
     assert json.loads((tmp_path / "report" / "chosen" / protocol.CHOICE).read_text())["pendulum"][0] == "model=tcblran_plus"
 
 
-def test_the_command_refuses_bad_seeds_and_systems_in_one_line(capsys):
-    from experiments import protocol as command
-
-    for argv, message in ((["--select-seeds", "0,x"], "--select-seeds='0,x'"), (["--report-seeds", "1,2"], "at least 5"),
-                          (["--systems", "pendulum,foo"], "unknown system or noise ['foo']")):
-        with pytest.raises(SystemExit) as exit_:
-            command.main(argv)
-        err = capsys.readouterr().err
-        assert exit_.value.code == 2 and message in err and err.count("\n") == 1
+@pytest.mark.parametrize("arg, message", [
+    ("select_seeds=[0,x]", "select_seeds"),
+    ("report_seeds=[1,2]", "at least 5"),
+    ("systems=[pendulum,foo]", "unknown or no system or noise ['foo']"),
+])
+def test_the_command_refuses_bad_seeds_and_systems(arg, message, tmp_path):
+    proc = cli("experiments.protocol", arg, f"out={tmp_path / 'protocol'}")
+    assert proc.returncode != 0 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "protocol").exists()

@@ -83,7 +83,7 @@ def test_01_the_studies_refuse_a_recorded_target(finished, tmp_path):
         results["config"]["system"]["_target_"] = "evil_mod2.make"
         (run / "results.json").write_text(json.dumps(results))
         for study in (ablation.ablate_run, data_seeds.validation_scores):
-            with pytest.raises(ConfigError, match="--allow-target evil_mod2.make"):
+            with pytest.raises(ConfigError, match=r"allow_target=\[evil_mod2.make\]"):
                 study(str(run))
         assert not marker.exists()
     finally:

@@ -1,5 +1,5 @@
 """Installable anywhere: the built wheel, installed in a fresh virtual environment outside the
-repository, trains a short run with its console script and predicts from it."""
+repository, trains a short run with its console script, predicts from it, and runs a one-cell grid."""
 
 import os
 import subprocess
@@ -33,6 +33,10 @@ def test_the_wheel_installs_and_runs_outside_the_repository(tmp_path):
     np.savez(work / "in.npz", y0=np.zeros((2, 64)), u=np.zeros((2, 5, 1)))
     _run([str(bin_dir / "tcblran-predict"), "run_dir=run", "input=in.npz", "output=out.npz"], cwd=work, env=env)
     assert np.load(work / "out.npz")["y"].shape == (2, 2, 6, 64)
+    _run([str(bin_dir / "tcblran-reproduce"), "system=pendulum", "noise=clean", "model=blran", "+debug=small",
+          "train.epochs=10", "hydra.sweep.dir=grid/runs"], cwd=work, env=env)  # the grid's config and callback ship
+    assert (work / "grid" / "runs" / "pendulum_clean_blran" / "results.json").exists()
+    assert "| pendulum/clean |" in (work / "grid" / "summary.md").read_text()
     imported = _run([str(bin_dir / "python"), "-c", "import tcblran_jax, experiments; print(tcblran_jax.__file__)"],
                     cwd=work, env=env).stdout
     assert str(tmp_path / "venv") in imported

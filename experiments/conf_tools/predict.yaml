@@ -2,14 +2,6 @@
 # Writes nothing but OUT.npz: no Hydra output folder, logs to the terminal.
 defaults:
   - predict_schema
+  - tool
   - override hydra/job_logging: stdout
   - _self_
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job_logging:
-    loggers:
-      jax._src.xla_bridge:
-        level: WARNING

@@ -3,7 +3,10 @@
 import json
 import os
 
+import pytest
+
 from tcblran_bench import benchmark
+from tcblran_jax.config import ConfigError
 from tcblran_bench.report import format_report, md_table
 
 RESULTS = os.path.join(os.path.dirname(__file__), os.pardir, "results", "benchmark_cpu.json")
@@ -33,3 +36,31 @@ def test_report_and_targets_come_from_the_measurements():
 def test_missing_parts_are_not_measured():
     targets = benchmark.check_targets({"real": {}, "steps": {}})
     assert all(t["value"] is None and t["met"] is None and t["note"] == "not measured" for t in targets)
+
+
+def _command_line(**given):
+    """The benchmark's typed command line, as Hydra builds it from the schema."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.merge(OmegaConf.structured(benchmark.BenchmarkConfig), given)
+
+
+@pytest.mark.parametrize("given, message", [
+    ({"settings": ["pendulum", "foo"]}, "settings=['pendulum', 'foo']: expected one or more of"),
+    ({"settings": []}, "settings=[]"),
+    ({"batching": ["vmap", "scan"]}, "batching=['vmap', 'scan']"),
+    ({"skip": ["grid", "gpu"]}, "skip=['grid', 'gpu']"),
+    ({"seeds": [10, 0]}, "seeds=[10, 0]: positive seed counts"),
+    ({"min_steps": 0}, "min_steps=0 must be >= 1"),
+])
+def test_the_command_line_refuses_bad_choices_in_one_line(given, message):
+    with pytest.raises(ConfigError) as err:
+        benchmark.check(_command_line(**given))
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_the_plan_takes_what_the_command_line_gives_over_the_quick_defaults():
+    plan = benchmark.make_plan(_command_line(quick=True, seeds=[3], min_calls=7))
+    assert plan.seeds == (3,) and plan.min_calls == 7
+    assert plan.chunk_epochs == benchmark.QUICK.chunk_epochs and plan.min_steps == benchmark.QUICK.min_steps
+    assert benchmark.make_plan(_command_line()) == benchmark.Plan()

@@ -89,14 +89,16 @@ def finished(out: str, stage: str, name: str, regime: str, systems, noises, seed
 
 def run_sweeps(out: str, stage: str, configs: dict, systems, noises, seeds, split: str, extra=(), log=print) -> None:
     """Every sweep of a stage that is not finished yet: one per (configuration, regime, group of
-    systems sharing its overrides)."""
+    systems sharing its overrides), over the group's systems that still lack a run (a finished
+    run would only be re-evaluated)."""
     for name, per_system in configs.items():
         groups: dict = {}
         for system in systems:
             groups.setdefault(tuple(per_system[system]), []).append(system)
         for regime in REGIMES:
-            for overrides, group in groups.items():
-                if finished(out, stage, name, regime, group, noises, seeds):
+            for overrides, systems_sharing in groups.items():
+                group = [s for s in systems_sharing if not finished(out, stage, name, regime, [s], noises, seeds)]
+                if not group:
                     continue
                 command = sweep(out, stage, name, regime, group, noises, seeds, overrides, split, extra)
                 log("$ " + " ".join(shlex.quote(c) for c in command))

@@ -71,6 +71,21 @@ def test_a_report_never_mixes_two_chosen_configurations(tmp_path):
     assert recorded == {"pendulum": ["model=tcblran_plus"], "duffing": ["model=tcblran_plus"]}
 
 
+def test_a_resumed_stage_sweeps_only_the_systems_still_missing_runs(tmp_path, monkeypatch):
+    for seed in (0, 1):
+        run = tmp_path / "select" / "ed" / "paper" / f"pendulum_clean_seed{seed}"
+        run.mkdir(parents=True)
+        (run / "results.json").write_text("{}")
+    commands = []
+    monkeypatch.setattr(protocol.subprocess, "call", lambda command: commands.append(command) or 0)
+    configs = {"ed": {"pendulum": ("+experiment=ed",), "duffing": ("+experiment=ed",)}}
+    protocol.run_sweeps(str(tmp_path), "select", configs, ["pendulum", "duffing"], ["clean"], [0, 1], "validation",
+                        log=lambda _: None)
+    assert len(commands) == len(protocol.REGIMES)
+    paper, *others = commands  # the paper regime has pendulum finished; the others have nothing yet
+    assert "system=duffing" in paper and all("system=pendulum,duffing" in c for c in others)
+
+
 @pytest.mark.slow
 def test_the_command_chooses_reports_and_resumes(tmp_path):
     tiny = ["+debug=small", "train.epochs=2", "train.steps=null", "run.log_every=2", "run.checkpoint_every=2"]

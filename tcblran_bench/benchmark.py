@@ -636,15 +636,15 @@ def stage(results: dict, name: str, what: str):
     print(f"[benchmark] {name}: done in {cpu['wall_s']:.1f} s", file=sys.stderr, flush=True)
 
 
-def run(args) -> dict:
+def run(cmd) -> dict:
     """Every measurement the command line (`BenchmarkConfig`) asks for, as one JSON-able dict."""
-    check(args)
-    plan, skip = make_plan(args), set(args.skip)
-    results = {"machine": machine_info(), "quick": args.quick, "plan": dataclasses.asdict(plan),
-               "overrides": list(args.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "bench": {}}
+    check(cmd)
+    plan, skip = make_plan(cmd), set(cmd.skip)
+    results = {"machine": machine_info(), "quick": cmd.quick, "plan": dataclasses.asdict(plan),
+               "overrides": list(cmd.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "bench": {}}
     settings = {}
-    for name in args.settings:
-        cfg = compose([*SETTINGS[name], *args.overrides])
+    for name in cmd.settings:
+        cfg = compose([*SETTINGS[name], *cmd.overrides])
         with stage(results, f"{name}/data", "dataset simulation"):
             settings[name], results["data"][name] = prepare(name, cfg)
         results["settings"][name] = {"overrides": list(SETTINGS[name]), "seeds": cfg.train.seeds,
@@ -652,26 +652,26 @@ def run(args) -> dict:
                                      "shape": shape_key(settings[name].step_cfg)}
         with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, one program vs a loop"):
             results["steps"][name] = measure_steps(settings[name], plan)
-        if name == "pendulum" and args.torch_python:  # right after the JAX steps: the machine's speed drifts
-            with stage(results, "torch", f"the PyTorch step in {args.torch_python}"):
-                results["torch"] = torch_step(args.torch_python, settings[name], cfg.train.seeds)
-                if args.torch_reference:
-                    results["torch"]["reference"] = torch_reference(args.torch_python, args.torch_reference)
+        if name == "pendulum" and cmd.torch_python:  # right after the JAX steps: the machine's speed drifts
+            with stage(results, "torch", f"the PyTorch step in {cmd.torch_python}"):
+                results["torch"] = torch_step(cmd.torch_python, settings[name], cfg.train.seeds)
+                if cmd.torch_reference:
+                    results["torch"]["reference"] = torch_reference(cmd.torch_python, cmd.torch_reference)
         if "real" not in skip:
             with stage(results, f"{name}/real", "run_lib.train_and_evaluate"):
                 results["real"][name] = real_run(settings[name], plan)
     if "grid" not in skip:
         with stage(results, "grid", "data, evaluation and peers of every cell"):
-            results["grid"] = project_grid(step_classes(settings, results["steps"], results["real"]), args.overrides)
-    if args.measure_grid:
+            results["grid"] = project_grid(step_classes(settings, results["steps"], results["real"]), cmd.overrides)
+    if cmd.measure_grid:
         with stage(results, "grid_measured", "python -m experiments.reproduce (long)"):
-            results["grid_measured"] = measure_grid(args.overrides)
+            results["grid_measured"] = measure_grid(cmd.overrides)
     if "memory" not in skip:
         with stage(results, "memory", f"vdp, {plan.memory_seeds} seeds, in a subprocess"):
-            results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, args.overrides)
+            results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, cmd.overrides)
     if "startup" not in skip:
         with stage(results, "startup", "the default run, cold and from the persistent cache, in subprocesses"):
-            results["startup"] = startup_probe(args.overrides)
+            results["startup"] = startup_probe(cmd.overrides)
     results["machine"] |= {"load_avg_end": list(os.getloadavg()), "peak_rss_mb": rss_mb()}
     results["targets"] = check_targets(results)
     return results

@@ -6,7 +6,7 @@ default run's start-up, and (with `torch_python=PYTHON`) the same step in PyTorc
 are cold: the persistent compilation cache is off for this process and the subprocesses it
 starts, except the start-up probe, which measures a warm start on purpose. Every argument is a
 field of `tcblran_bench.benchmark.BenchmarkConfig`; `'overrides=["train.seeds=4"]'` applies
-Hydra overrides to every setting. All logic lives in `tcblran_bench.benchmark`.
+Hydra overrides to every setting. All logic lives in `tcblran_bench` (its `benchmark` module runs the parts).
 """
 
 import os

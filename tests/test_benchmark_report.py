@@ -6,8 +6,10 @@ import os
 import pytest
 
 from tcblran_bench import benchmark
-from tcblran_jax.config import ConfigError
 from tcblran_bench.report import format_report, md_table
+from tcblran_bench.settings import QUICK, Plan
+from tcblran_bench.targets import check_targets
+from tcblran_jax.config import ConfigError
 
 RESULTS = os.path.join(os.path.dirname(__file__), os.pardir, "results", "benchmark_cpu.json")
 
@@ -24,7 +26,7 @@ def test_report_and_targets_come_from_the_measurements():
     assert f"| 10 | {row['batching']} | 2 | {row['vmapped']['median_ms']:.2f} |" in text
     assert f"| cold | {results['startup']['cold']['wall_s']:.2f} |" in text
     assert f"10 seed(s) {results['torch']['ms_per_step']['10']:.2f} ms/step" in text
-    targets = {t["target"]: t for t in benchmark.check_targets(results)}
+    targets = {t["target"]: t for t in check_targets(results)}
     assert targets["startup_warm_s"]["value"] == results["startup"]["warm"]["wall_s"]
     assert targets["startup_warm_s"]["met"] is (results["startup"]["warm"]["wall_s"] <= 7)
     real = results["real"]["pendulum"]
@@ -34,7 +36,7 @@ def test_report_and_targets_come_from_the_measurements():
 
 
 def test_missing_parts_are_not_measured():
-    targets = benchmark.check_targets({"real": {}, "steps": {}})
+    targets = check_targets({"real": {}, "steps": {}})
     assert all(t["value"] is None and t["met"] is None and t["note"] == "not measured" for t in targets)
 
 
@@ -62,5 +64,5 @@ def test_the_command_line_refuses_bad_choices_in_one_line(given, message):
 def test_the_plan_takes_what_the_command_line_gives_over_the_quick_defaults():
     plan = benchmark.make_plan(_command_line(quick=True, seeds=[3], min_calls=7))
     assert plan.seeds == (3,) and plan.min_calls == 7
-    assert plan.chunk_epochs == benchmark.QUICK.chunk_epochs and plan.min_steps == benchmark.QUICK.min_steps
-    assert benchmark.make_plan(_command_line()) == benchmark.Plan()
+    assert plan.chunk_epochs == QUICK.chunk_epochs and plan.min_steps == QUICK.min_steps
+    assert benchmark.make_plan(_command_line()) == Plan()

@@ -16,7 +16,7 @@ import os
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import ablation, report
 
@@ -32,6 +32,7 @@ class AblateConfig:
 ConfigStore.instance().store(name="ablate_schema", node=AblateConfig)
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="ablate", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

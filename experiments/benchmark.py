@@ -19,11 +19,12 @@ import hydra  # noqa: E402
 from hydra.core.config_store import ConfigStore  # noqa: E402
 
 from tcblran_bench import benchmark  # noqa: E402
-from tcblran_jax.cli import refuse_bad_input  # noqa: E402
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input  # noqa: E402
 
 ConfigStore.instance().store(name="benchmark_schema", node=benchmark.BenchmarkConfig)
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="benchmark", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

@@ -16,7 +16,7 @@ from omegaconf import MISSING, OmegaConf
 
 from tcblran_bench import control as bench
 from tcblran_jax import checkpoint as ckpt_lib
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 
 
@@ -34,6 +34,7 @@ class BenchmarkControlConfig:
 ConfigStore.instance().store(name="benchmark_control_schema", node=BenchmarkControlConfig)
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="benchmark_control", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

@@ -20,6 +20,7 @@ import sys
 import hydra
 from hydra.core.config_store import ConfigStore
 
+from tcblran_jax.cli import one_line_config_errors
 from tcblran_studies.grid import MODELS
 
 DATA_SEEDS = (0, 1, 2)
@@ -85,6 +86,7 @@ class BeyondConfig:
 ConfigStore.instance().store(name="beyond_schema", node=BeyondConfig)
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="beyond", version_base="1.3")
 def main(cfg) -> None:
     for step in commands():

@@ -20,7 +20,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import folder, loading
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_jax.choices import Split
 from tcblran_jax.control import MPC, Solver, Task
@@ -85,6 +85,7 @@ def run(cfg) -> list[str]:
     return control_report.write_study(out, study, trajectories, reference)
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf", config_name="control_command", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

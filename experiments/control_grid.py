@@ -22,7 +22,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from experiments.control import ControlSettings, setting
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import control_grid
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
@@ -87,6 +87,7 @@ def run(cfg) -> str:
     return pathlib.Path(cfg.out, "control_summary.md").read_text()
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="control_grid", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

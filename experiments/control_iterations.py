@@ -16,7 +16,7 @@ import sys
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import control_iterations
 
@@ -49,6 +49,7 @@ def run(cfg) -> str:
     return control_iterations.write(cfg.out, rows, command)
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="control_iterations", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

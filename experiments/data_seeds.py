@@ -15,7 +15,7 @@ import dataclasses
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import data_seeds
 
@@ -31,6 +31,7 @@ class DataSeedsConfig:
 ConfigStore.instance().store(name="data_seeds_schema", node=DataSeedsConfig)
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="data_seeds", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

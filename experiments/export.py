@@ -21,7 +21,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import export, folder, loading
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 
 
@@ -59,6 +59,7 @@ def write(cfg) -> str:
     return output
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="export", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

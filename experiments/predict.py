@@ -16,7 +16,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import inference
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 
 
@@ -39,6 +39,7 @@ def arguments(cfg) -> dict:
     return {k: cfg[k] for k in ("run_dir", "input", "output")}
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="predict", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

@@ -21,7 +21,7 @@ import sys
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import protocol
 from tcblran_studies.grid import NOISES, SYSTEMS
@@ -49,6 +49,7 @@ def check_choices(systems, noises) -> None:
         raise ConfigError(f"unknown or no system or noise {unknown}; choose from {list(SYSTEMS)} and {list(NOISES)}")
 
 
+@one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="protocol", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:

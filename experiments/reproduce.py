@@ -13,8 +13,9 @@ import experiments  # noqa: F401  (host devices, before JAX starts)
 import hydra
 
 from experiments.run import task
+from tcblran_jax.cli import one_line_config_errors
 
-main = hydra.main(config_path="conf", config_name="reproduce", version_base="1.3")(task)
+main = one_line_config_errors(hydra.main(config_path="conf", config_name="reproduce", version_base="1.3")(task))
 
 if __name__ == "__main__":
     main()

@@ -14,7 +14,7 @@ from hydra.core.hydra_config import HydraConfig
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import run as run_lib
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_studies import plots
 
 config_lib.register()
@@ -50,7 +50,7 @@ def task(cfg) -> None:
         plots.run_error_vs_time(results, os.path.join(out_dir, "error_vs_time"))
 
 
-main = hydra.main(config_path="conf", config_name="config", version_base="1.3")(task)
+main = one_line_config_errors(hydra.main(config_path="conf", config_name="config", version_base="1.3")(task))
 
 if __name__ == "__main__":
     main()

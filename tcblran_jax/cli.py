@@ -16,9 +16,46 @@ EXIT_BAD_INPUT = 2
 BAD_INPUT = (ConfigError, DataError, PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError)
 
 
-def one_line(err: BaseException) -> str:
+def one_line(err: BaseException | str) -> str:
     """An error's message on one line (omegaconf's span several)."""
     return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
+
+
+def _debugging() -> bool:
+    return bool(os.environ.get("TCBLRAN_DEBUG")) or bool({"run.debug=true", "debug=true"} & set(sys.argv))
+
+
+def hydra_error_line(err: BaseException) -> str:
+    """A Hydra or OmegaConf error (a bad override, a value of the wrong type, an unknown group
+    option) on one line: its message, then the first line of what caused it."""
+    message = str(err).split("Config search path:")[0]  # where Hydra looked: noise to a user
+    cause = err.__cause__
+    detail = str(cause).strip().splitlines()[0] if cause is not None and str(cause).strip() else ""
+    return one_line(message) + (f": {detail}" if detail else "")
+
+
+def one_line_config_errors(main):
+    """Hydra's own refusals of the command line as one line `error: ...` and exit status 2, like
+    `refuse_bad_input`, instead of Hydra's several lines and exit status 1.
+
+    Hydra reports these inside `hydra.main` and offers no hook for the format, so this wrapper turns
+    its reporting off (`HYDRA_FULL_ERROR=1`: it raises instead) and reports them itself.
+    """
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    @functools.wraps(main)
+    def wrapper(*args, **kwargs):
+        os.environ["HYDRA_FULL_ERROR"] = "1"
+        try:
+            return main(*args, **kwargs)
+        except (HydraException, OmegaConfBaseException) as err:
+            if _debugging():
+                raise
+            print(f"error: {hydra_error_line(err)}", file=sys.stderr, flush=True)
+            sys.exit(EXIT_BAD_INPUT)
+
+    return wrapper
 
 
 def refuse_bad_input(fn):
@@ -32,7 +69,7 @@ def refuse_bad_input(fn):
         try:
             return fn(*args, **kwargs)
         except BAD_INPUT as err:
-            if os.environ.get("TCBLRAN_DEBUG") or {"run.debug=true", "debug=true"} & set(sys.argv):
+            if _debugging():
                 raise
             logging.getLogger("tcblran_jax").debug("bad input", exc_info=True)
             print(f"error: {one_line(err)}", file=sys.stderr, flush=True)

@@ -136,14 +136,16 @@ def test_existing_checkpoints_without_resume_are_refused(reference_run):
         pytest.param(["noise.snr_db=loud"], "snr_db", marks=pytest.mark.slow),
         pytest.param(["system=from_file"], "data.path", marks=pytest.mark.slow),
         (["train.no_such_key=1"], "no_such_key"),
+        (["model.k_m=abc"], "model.k_m=abc: Value 'abc' of type 'str' could not be converted to Integer"),
+        (["train.epochs=["], "no viable alternative at input '['"),
     ],
 )
 def test_bad_config_is_one_line_and_exit_2_before_compute(override, needle, tmp_path):
     out = tmp_path / "run"
     proc = cli(RUN, *override, f"hydra.run.dir={out}", timeout=120)
-    assert proc.returncode != 0
-    assert needle in proc.stderr
-    assert "Traceback" not in proc.stderr
+    assert proc.returncode == 2  # Hydra's own refusals too (a type, a key, a group option), not its exit 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
     assert not (out / "results.json").exists() and not (out / "checkpoints").exists()
 
 

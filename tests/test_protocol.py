@@ -117,5 +117,6 @@ def test_the_command_chooses_reports_and_resumes(tmp_path):
 ])
 def test_the_command_refuses_bad_seeds_and_systems(arg, message, tmp_path):
     proc = cli("experiments.protocol", arg, f"out={tmp_path / 'protocol'}")
-    assert proc.returncode != 0 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and proc.stderr.startswith("error: ") and message in proc.stderr
+    assert proc.stderr.strip().count("\n") == 0
     assert not (tmp_path / "protocol").exists()

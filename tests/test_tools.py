@@ -19,10 +19,14 @@ def run_dir(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("module", ["experiments.predict", "experiments.export"])
-def test_help_works(module):
+@pytest.mark.parametrize("module, key", [("experiments.predict", "run_dir"), ("experiments.export", "run_dir"),
+                                         ("experiments.protocol", "select_seeds"), ("experiments.ablate", "compare"),
+                                         ("experiments.data_seeds", "grids"), ("experiments.beyond", "dry_run"),
+                                         ("experiments.benchmark", "torch_python")])
+def test_help_names_the_command_and_its_keys(module, key):
     proc = cli(module, "--help", timeout=120)
-    assert proc.returncode == 0 and "run_dir" in proc.stdout
+    assert proc.returncode == 0 and proc.stdout.startswith(f"python -m {module} [key=value ...]")
+    assert f"\n{key}:" in proc.stdout
 
 
 def test_export_npz_from_the_command_line_is_the_loaded_model(run_dir, tmp_path):

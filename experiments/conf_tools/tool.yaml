@@ -9,3 +9,8 @@ hydra:
     loggers:
       jax._src.xla_bridge:
         level: WARNING
+  help:
+    header: |
+      python -m experiments.${hydra.job.name} [key=value ...]
+      Every key is in the config below, with its default. What the command does and what each key
+      means: python -c "import experiments.${hydra.job.name} as m; print(m.__doc__)"

@@ -12,7 +12,6 @@ import experiments  # noqa: F401  (host devices, before JAX starts)
 
 import dataclasses
 import pathlib
-import shlex
 import subprocess
 import sys
 import time
@@ -22,7 +21,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from experiments.control import ControlSettings, setting
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import invocation, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import control_grid
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
@@ -75,7 +74,7 @@ def run(cfg) -> str:
     check_choices(cfg)
     make_setting = settings_maker(OmegaConf.to_object(cfg.control))
     make_setting(control_grid.TASKS[0], 1.0)  # bad control values are refused before any training
-    command = "python -m experiments.control_grid " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = invocation("experiments.control_grid")
     t0 = time.perf_counter()
     for regime in cfg.regimes:
         if cfg.train:

@@ -10,13 +10,11 @@ initial states of the run's validation trajectory. Writes `OUT.json` and `OUT.md
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
 import dataclasses
-import shlex
-import sys
 
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import invocation, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import control_iterations
 
@@ -45,7 +43,7 @@ def run(cfg) -> str:
         if getattr(cfg, name) < 1:
             raise ConfigError(f"{name}={getattr(cfg, name)} must be >= 1")
     rows = control_iterations.measure(list(cfg.runs), counts, num_ics=cfg.num_ics, seeds=cfg.seeds)
-    command = "python -m experiments.control_iterations " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    command = invocation("experiments.control_iterations")
     return control_iterations.write(cfg.out, rows, command)
 
 

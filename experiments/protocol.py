@@ -15,13 +15,11 @@ was cut resumes from its checkpoints, so rerunning the command continues it.
 import experiments  # noqa: F401
 
 import dataclasses
-import shlex
-import sys
 
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import invocation, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import protocol
 from tcblran_studies.grid import NOISES, SYSTEMS
@@ -57,7 +55,7 @@ def main(cfg) -> None:
     select, report_seeds = tuple(cfg.select_seeds), tuple(cfg.report_seeds)
     protocol.check_seeds(select, report_seeds)
     check_choices(systems, noises)
-    command = shlex.join(["python", "-m", "experiments.protocol", *sys.argv[1:]])
+    command = invocation("experiments.protocol")
     candidates = {name: protocol.model_overrides(name, systems) for name in protocol.CANDIDATES}
     protocol.run_sweeps(cfg.out, "select", candidates, systems, noises, select, "validation", overrides)
     scores = protocol.selection_scores(protocol.read_stage(cfg.out, "select"))

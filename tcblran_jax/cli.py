@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import shlex
 import sys
 
 from tcblran_jax.config import ConfigError
@@ -19,6 +20,11 @@ BAD_INPUT = (ConfigError, DataError, PermissionError, IsADirectoryError, NotADir
 def one_line(err: BaseException | str) -> str:
     """An error's message on one line (omegaconf's span several)."""
     return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
+
+
+def invocation(module: str) -> str:
+    """This process's command line as `python -m MODULE ARGS`, shell-quoted: what a study records."""
+    return shlex.join(["python", "-m", module, *sys.argv[1:]])
 
 
 def _debugging() -> bool:

@@ -101,7 +101,7 @@ def run_sweeps(out: str, stage: str, configs: dict, systems, noises, seeds, spli
                 if not group:
                     continue
                 command = sweep(out, stage, name, regime, group, noises, seeds, overrides, split, extra)
-                log("$ " + " ".join(shlex.quote(c) for c in command))
+                log("$ " + shlex.join(command))
                 if subprocess.call(command) != 0:
                     raise RuntimeError(f"the {stage} sweep {name}/{regime}/{','.join(group)} failed; rerun to resume it")
 

@@ -6,8 +6,6 @@ import glob
 import json
 import os
 import platform
-import shlex
-import sys
 import time
 
 import numpy as np
@@ -15,7 +13,7 @@ from hydra.experimental.callback import Callback
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import run as run_lib
-from tcblran_jax.cli import refuse_bad_input
+from tcblran_jax.cli import invocation, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_jax.loading import load_run
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
@@ -160,11 +158,6 @@ def _trajectory_figure(runs: dict, system: str, fig_dir: str, allowed_targets=()
                                  title=f"{system}: one test IC, clean training data")
 
 
-def previous_summary(out_dir: str) -> dict:
-    """The existing `summary.json` of `out_dir`, or `{}`."""
-    return ckpt_lib.read_json(os.path.join(out_dir, "summary.json"))
-
-
 def write_report(out_dir: str, *, wall_s: float | None = None, command: str = "", allowed_targets=()) -> dict:
     """Aggregate `out_dir/runs/*` into `out_dir/summary.{json,md}` and `out_dir/figures/`."""
     runs = load_runs(os.path.join(out_dir, "runs"))
@@ -206,6 +199,6 @@ class WriteReport(Callback):
         targets = tuple(o.partition("=")[2] for o in overrides if o.lstrip("+").startswith("system._target_="))
         out = report_dir(config.hydra.sweep.dir)
         summary = write_report(out, wall_s=time.perf_counter() - self._t0, allowed_targets=targets,
-                               command=shlex.join(["python", "-m", "experiments.reproduce", *sys.argv[1:]]))
+                               command=invocation("experiments.reproduce"))
         print(open(os.path.join(out, "summary.md")).read())
         print(f"wrote {out}/summary.json, {out}/summary.md and {len(summary['figures'])} figure files")

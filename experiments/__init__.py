@@ -10,8 +10,11 @@
 """
 
 import os as _os
+import time as _time
 
-from tcblran_studies.machine import usable_cores
+STARTED = _time.perf_counter()  # the process's start of work: timing.json's startup_s counts from here
+
+from tcblran_studies.machine import usable_cores  # noqa: E402
 
 CONF_DIR = _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "conf")  # the Hydra configs, installed with the package
 

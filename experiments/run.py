@@ -45,9 +45,12 @@ def task(cfg) -> None:
     """Train and evaluate one composed config into Hydra's output folder (also `experiments.reproduce`'s jobs)."""
     typed = share_cores(config_lib.validate(config_lib.to_config(cfg)))
     out_dir = HydraConfig.get().runtime.output_dir  # hydra.run.dir, or the sweep's subdir
-    results = run_lib.train_and_evaluate(typed, out_dir)
-    if "evaluation" in results:
-        plots.run_error_vs_time(results, os.path.join(out_dir, "error_vs_time"))
+    run_lib.train_and_evaluate(typed, out_dir, figures=error_vs_time, started=experiments.STARTED)
+
+
+def error_vs_time(results: dict, out_dir: str) -> None:
+    """The run's figure: the error against time, per seed and for the ensemble."""
+    plots.run_error_vs_time(results, os.path.join(out_dir, "error_vs_time"))
 
 
 main = one_line_config_errors(hydra.main(config_path="conf", config_name="config", version_base="1.3")(task))

@@ -2,7 +2,8 @@
 
 `python -m experiments.benchmark [quick=true] [json=PATH]` runs `run` and `write`. The parts live
 beside it: `chunk` (step times), `real_loop` (the real run and the default run's start-up),
-`grid`, `memory`, `pytorch`, and `targets` (issue 15's). Every number comes from the real code paths: settings composed from `conf/` by Hydra, data from `run_lib.build_dataset`,
+`grid`, `memory`, `pytorch`, `profile` (a `jax.profiler` trace of the real loop) and `targets` (issue
+15's). Every number comes from the real code paths: settings composed from `conf/` by Hydra, data from `run_lib.build_dataset`,
 the compiled `train.run_chunk` placed and configured as `trainer.train` does (`trainer.plan`,
 `trainer.device_windows`), and `run_lib.train_and_evaluate` itself, with the trainer's own phase
 timings (`timing.json`), for the numbers "inside the real training loop".
@@ -21,6 +22,7 @@ from tcblran_bench.chunk import measure_steps
 from tcblran_bench.grid import measure_grid, project_grid, shape_key, step_classes
 from tcblran_bench.instruments import cpu_meter, machine_info, rss_mb
 from tcblran_bench.memory import memory_subprocess
+from tcblran_bench.profile import profile_config, profiled_run
 from tcblran_bench.pytorch import torch_reference, torch_step
 from tcblran_bench.real_loop import real_run, startup_probe
 from tcblran_bench.report import format_report
@@ -29,7 +31,7 @@ from tcblran_bench.targets import check_targets
 from tcblran_jax import trainer as trainer_lib
 from tcblran_jax.config import ConfigError
 
-PARTS = ("real", "grid", "memory", "startup")  # what skip=[...] may leave out
+PARTS = ("real", "profile", "grid", "memory", "startup")  # what skip=[...] may leave out
 
 
 @dataclasses.dataclass
@@ -92,7 +94,7 @@ def run(cmd) -> dict:
     check(cmd)
     plan, skip = make_plan(cmd), set(cmd.skip)
     results = {"machine": machine_info(), "quick": cmd.quick, "plan": dataclasses.asdict(plan),
-               "overrides": list(cmd.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "bench": {}}
+               "overrides": list(cmd.overrides), "settings": {}, "data": {}, "steps": {}, "real": {}, "profile": {}, "bench": {}}
     settings = {}
     for name in cmd.settings:
         cfg = compose([*SETTINGS[name], *cmd.overrides])
@@ -111,6 +113,9 @@ def run(cmd) -> dict:
         if "real" not in skip:
             with stage(results, f"{name}/real", "run_lib.train_and_evaluate"):
                 results["real"][name] = real_run(settings[name], plan)
+        if "profile" not in skip:
+            with stage(results, f"{name}/profile", f"the real loop under jax.profiler, {plan.profile_epochs} epochs"):
+                results["profile"][name] = profiled_run(profile_config(settings[name].cfg, plan.profile_epochs))
     if "grid" not in skip:
         with stage(results, "grid", "data, evaluation and peers of every cell"):
             results["grid"] = project_grid(step_classes(settings, results["steps"], results["real"]), cmd.overrides)

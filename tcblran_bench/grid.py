@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from tcblran_bench.instruments import read_text, timed
-from tcblran_bench.real_loop import loop_counts
+from tcblran_bench.real_loop import num_chunks
 from tcblran_bench.settings import REPO, Setting, compose
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import model as model_lib
@@ -79,7 +79,7 @@ def grid_cell(system: str, noise: str, model: str, overrides) -> dict:
     return {
         "cell": setting.name, "key": shape_key(step_cfg), "compile_key": repr(train_lib.compile_key(step_cfg)),
         "seeds": cfg.train.seeds, "epochs": epochs,
-        "steps": epochs * step_cfg.num_blocks, "chunks": loop_counts(cfg.run, epochs)["chunks"],
+        "steps": epochs * step_cfg.num_blocks, "chunks": num_chunks(cfg.run, epochs),
         "data_s": data_s, **evals,
     }
 

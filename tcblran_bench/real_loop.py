@@ -18,10 +18,9 @@ from tcblran_jax import run as run_lib
 from tcblran_jax import trainer as trainer_lib
 
 
-def loop_counts(r: config_lib.RunConfig, epochs: int) -> dict:
-    """How many chunks (compiled calls) and checkpoints `trainer.train` makes over `epochs` from 0."""
-    ends = [min(e + r.log_every, epochs) for e in range(0, epochs, r.log_every)]
-    return {"chunks": len(ends), "checkpoints": sum(e % r.checkpoint_every == 0 or e == epochs for e in ends)}
+def num_chunks(r: config_lib.RunConfig, epochs: int) -> int:
+    """How many chunks (compiled calls) `trainer.train` makes over `epochs` from 0."""
+    return -(-epochs // r.log_every)
 
 
 RUN_IN_SUBPROCESS = """
@@ -56,7 +55,7 @@ def real_run(setting: Setting, plan: Plan) -> dict:
     timing, total = timed_run(cfg)
     epochs = trainer_lib.num_epochs(cfg, timing["steps_per_epoch"])
     steps, wall, compile_s = epochs * timing["steps_per_epoch"], timing["trainer_s"], timing["compile_s"]
-    counts = loop_counts(cfg.run, epochs)
+    counts = {"chunks": num_chunks(cfg.run, epochs), "checkpoints": timing["checkpoints"]}
     out = {
         "seeds": cfg.train.seeds, "epochs": epochs, "steps": steps, **counts, "devices": timing["devices"],
         "total_s": total, "wall_s": wall, "compile_s": compile_s, "train_s": timing["train_s"],

@@ -93,6 +93,8 @@ def format_report(results: dict) -> str:
     parts.append("### dataset simulation (`build_dataset`)\n\n" + md_table(
         ["setting", "first call s", "second call s"],
         [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
+    if results.get("profile"):
+        parts.append(profile_table(results["profile"], results["real"]))
     optional = {"grid": grid_table, "grid_measured": measured_grid_line, "memory": memory_line,
                 "startup": startup_table, "torch": torch_line}
     parts += [write(results[part]) for part, write in optional.items() if results.get(part)]  # parts run on request
@@ -103,7 +105,33 @@ def format_report(results: dict) -> str:
     return "\n\n".join(parts)
 
 
-PHASES = ("data_s", "init_s", "compile_s", "train_s", "checkpoint_s", "metrics_s", "eval_s", "peers_s")
+def untraced_us_per_kernel(profile: dict, real: dict | None) -> float | None:
+    """The real (untraced) run's device time per kernel: its train ms/step x devices / kernels per step."""
+    if not real or not profile["kernels_per_step"]:
+        return None
+    return 1e3 * real["train_ms_per_step"] * real["devices"] / profile["kernels_per_step"]
+
+
+def profile_table(profiles: dict, real: dict) -> str:
+    """The traced real loop per setting: device occupancy, the checkpoint writer, the kernels."""
+    rows = []
+    for name, p in profiles.items():
+        busy = [f for f in p["device_busy_fraction"] if f is not None]
+        top = ", ".join(f"{k} {100 * v:.0f} %" for k, v in list(p["kernel_share"].items())[:4])
+        rows.append([name, p["steps"], p["train_s"], min(busy) if busy else None, p["writer_s"],
+                     p["writer_during_train_s"], p["kernels_per_step"], p["kernel_mean_us"],
+                     untraced_us_per_kernel(p, real.get(name)), top])
+    return ("### profile: the real loop under `jax.profiler` (Python tracer off; the trace slows every kernel, so "
+            "its shares and counts are the measurement, not its seconds)\n\n"
+            "device busy = the least busy device's share of the train phase spent executing; writer = the "
+            "checkpoint thread's seconds, and those while the devices trained; kernels per step over all devices; "
+            "untraced us/kernel = the real run's train ms/step x devices / kernels per step\n\n" + md_table(
+                ["setting", "steps", "train s (traced)", "device busy", "writer s", "writer during train s",
+                 "kernels/step", "us/kernel (traced)", "us/kernel (untraced)", "kernel time by kind"], rows))
+
+
+PHASES = ("startup_s", "data_s", "init_s", "compile_s", "train_s", "checkpoint_s", "metrics_s", "eval_s", "peers_s",
+          "figures_s")
 
 
 def startup_table(probe: dict) -> str:
@@ -112,7 +140,8 @@ def startup_table(probe: dict) -> str:
              r["wall_s"] - sum(r["timing"].get(k, 0.0) for k in PHASES)] for label, r in probe.items()]
     return ("### start-up: the default run (`python -m experiments.run`) in a fresh process\n\n"
             "cold: an empty persistent compilation cache; warm: the cache the cold run filled; "
-            "rest = imports, Hydra, placement, the figure and files\n\n"
+            "startup = imports and Hydra, from `import experiments`; rest = the interpreter start, placement, the files "
+            "and the exit\n\n"
             + md_table(["cache", "wall s", *(k.removesuffix("_s") + " s" for k in PHASES), "rest s"], rows))
 
 

@@ -33,9 +33,10 @@ class Plan:
     warmup_calls: int = 1
     real_epochs: int | None = None  # None: the config's training length
     memory_seeds: int = 20
+    profile_epochs: int = 150  # epochs of the traced run (three chunks, a checkpoint written during the third)
 
 
-QUICK = Plan(seeds=(1, 2, 10), chunk_epochs=10, min_steps=40, min_calls=3, real_epochs=100)
+QUICK = Plan(seeds=(1, 2, 10), chunk_epochs=10, min_steps=40, min_calls=3, real_epochs=100, profile_epochs=20)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -119,10 +119,11 @@ class Checkpoints:
         self._pending = self._writer.submit(self._write, epoch, items)
 
     def _write(self, epoch: int, items: dict) -> None:
-        self._manager.save(epoch, args=ocp.args.Composite(**items), force=True)
-        self._manager.wait_until_finished()
-        step = self._step_dir(epoch)
-        write_atomic(os.path.join(step, DIGEST), folder_digest(step))
+        with jax.profiler.TraceAnnotation("checkpoint:write"):  # seen by tcblran_bench.profile
+            self._manager.save(epoch, args=ocp.args.Composite(**items), force=True)
+            self._manager.wait_until_finished()
+            step = self._step_dir(epoch)
+            write_atomic(os.path.join(step, DIGEST), folder_digest(step))
 
     def wait(self) -> None:
         """Block until the save in flight is on disk with its digest; raise what it raised."""

@@ -107,7 +107,8 @@ class RunConfig:
     overwrite: bool = False  # replace what an earlier run left in the folder (a finished run too)
     debug: bool = False  # tracebacks instead of one-line errors
     log_every: int = 50  # epochs per compiled chunk, metrics line and log line
-    checkpoint_every: int = 100  # epochs between checkpoints
+    checkpoint_every: int = 100  # epochs between checkpoints (the last epoch always gets one)
+    checkpoint_min_s: float = 10.0  # ... but none sooner than this many seconds after the previous one
     devices: Optional[int] = None  # None: every local device that divides the seed count
     batching: Optional[Batching] = None  # None: devices.default_batching
     loggers: list[Logger] = field(default_factory=lambda: [Logger.jsonl])  # e.g. +logger=tensorboard
@@ -239,6 +240,7 @@ def _validate_train(t: TrainConfig) -> None:
 def _validate_run(r: RunConfig) -> None:
     _need(r.log_every >= 1, f"run.log_every={r.log_every} must be >= 1")
     _need(r.checkpoint_every >= 1, f"run.checkpoint_every={r.checkpoint_every} must be >= 1")
+    _need(r.checkpoint_min_s >= 0, f"run.checkpoint_min_s={r.checkpoint_min_s} must be >= 0")
     _need(not (r.resume and r.overwrite), "run.resume=true and run.overwrite=true exclude each other")
     _need(r.devices is None or r.devices >= 1, f"run.devices={r.devices} must be >= 1 or null")
 

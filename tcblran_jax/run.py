@@ -10,6 +10,7 @@ import hashlib
 import json
 import logging
 import os
+import time
 
 import jax
 import numpy as np
@@ -156,16 +157,23 @@ PRODUCED = (RESULTS, TIMING, CONFIG, trainer_lib.METRICS, trainer_lib.CHECKPOINT
             *loggers_lib.OUTPUTS)
 
 
-def train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
-    """Run one configuration into `out_dir` (holding its lock) and return (and write) its results."""
+def train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures=None, started: float | None = None) -> dict:
+    """Run one configuration into `out_dir` (holding its lock) and return (and write) its results.
+
+    `figures(results, out_dir)`, if given, draws the run's figures before `results.json` is
+    written; `started`, the `time.perf_counter()` at which the process began (imports, Hydra),
+    makes `timing.json` count that start-up too.
+    """
     cfg = config_lib.validate(config_lib.to_config(cfg))
     folder_lib.prepare(out_dir)
     with folder_lib.owned(out_dir):
-        return _train_and_evaluate(cfg, out_dir)
+        return _train_and_evaluate(cfg, out_dir, figures, started)
 
 
-def _train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
+def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures, started: float | None) -> dict:
     clock = trainer_lib.PhaseClock()
+    if started is not None:
+        clock.seconds["startup"] = time.perf_counter() - started
     digest = data_digest(cfg)
     fp = fingerprint(cfg, digest)
     is_this_run = lambda record: same_run(cfg, digest, record)  # noqa: E731
@@ -177,21 +185,36 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str) -> dict:
     step_cfg = step_config(cfg, dataset)
     trainer_lib.check_resumable(cfg, out_dir, is_this_run)
     ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
-    state, train_info = trainer_lib.train(cfg, dataset, out_dir, step_cfg, fp, clock, is_this_run)
+    ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, trainer_lib.CHECKPOINTS))
+    try:  # the last checkpoint is written while the run is evaluated, and on disk before its results
+        state, train_info = trainer_lib.train(cfg, dataset, out_dir, ckpts, step_cfg, fp, clock, is_this_run)
+        results = scored(cfg, dataset, step_cfg.spec, state, fp, digest, clock)
+    finally:
+        with clock.phase("checkpoint"):
+            ckpts.close()
+    if figures is not None and "evaluation" in results:
+        with clock.phase("figures"):
+            figures(results, out_dir)
+    ckpt_lib.write_json_atomic(os.path.join(out_dir, TIMING), clock.timing() | train_info
+                               | {"backend": jax.default_backend()})
+    ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)  # last: the run is complete
+    return results
+
+
+def scored(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train_lib.TrainState, fp: str,
+           digest: str | None, clock: trainer_lib.PhaseClock) -> dict:
+    """The results of a trained state: what ran, on what data, and (with test arrays) its scores and the peers'."""
     diverged = [{"seed": s, "epoch": int(state.diverged_epoch[s])} for s in range(cfg.train.seeds) if state.diverged[s]]
     record = data_record(dataset) | ({} if digest is None else {"sha256": digest})
     results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": record, "diverged": diverged}
-    if dataset.eval_y is not None:
-        with clock.phase("eval"):
-            results["evaluation"] = evaluation(cfg, dataset, step_cfg.spec, state)
-        with clock.phase("peers"):
-            results["peers"] = eval_lib.evaluate_peers(dataset, cfg.peers)
-        log_scores(cfg, dataset, results)
-    else:
+    if dataset.eval_y is None:
         log.info("the data file has no test arrays: no evaluation")
-    timing = clock.timing() | train_info | {"backend": jax.default_backend()}
-    ckpt_lib.write_json_atomic(os.path.join(out_dir, TIMING), timing)
-    ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)
+        return results
+    with clock.phase("eval"):
+        results["evaluation"] = evaluation(cfg, dataset, spec, state)
+    with clock.phase("peers"):
+        results["peers"] = eval_lib.evaluate_peers(dataset, cfg.peers)
+    log_scores(cfg, dataset, results)
     return results
 
 

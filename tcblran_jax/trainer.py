@@ -40,9 +40,11 @@ class PhaseClock:
 
     @contextlib.contextmanager
     def phase(self, name: str):
+        """Time the block as phase `name` (a `phase:NAME` span in a `jax.profiler` trace)."""
         t0 = time.perf_counter()
         try:
-            yield
+            with jax.profiler.TraceAnnotation(f"phase:{name}"):
+                yield
         finally:
             self.last = time.perf_counter() - t0
             self.seconds[name] = self.seconds.get(name, 0.0) + self.last
@@ -167,9 +169,8 @@ def read_metrics(path: str, before_epoch: int) -> list[dict]:
     return rows
 
 
-def metric_rows(metrics: dict, first_epoch: int, step_cfg: train_lib.StepConfig) -> list[dict]:
-    """One row per epoch of a chunk's `(S, E)` metrics, with the epoch's learning rate."""
-    host = {k: np.asarray(v) for k, v in metrics.items()}
+def metric_rows(host: dict, first_epoch: int, step_cfg: train_lib.StepConfig) -> list[dict]:
+    """One row per epoch of a chunk's `(S, E)` metrics (host arrays), with the epoch's learning rate."""
     rows = []
     for e in range(next(iter(host.values())).shape[1]):
         epoch = first_epoch + e
@@ -179,10 +180,11 @@ def metric_rows(metrics: dict, first_epoch: int, step_cfg: train_lib.StepConfig)
     return rows
 
 
-def log_chunk(epoch: int, plan: Plan, metrics: dict, state, chunk_epochs: int, seconds: float) -> None:
-    """The progress line: epochs done, the loss over seeds, steps/s and the time left at that pace."""
-    loss = np.asarray(metrics["loss"][:, -1])
-    median = lambda k: float(np.nanmedian(np.asarray(metrics[k][:, -1])))
+def log_chunk(epoch: int, plan: Plan, host: dict, state, chunk_epochs: int, seconds: float) -> None:
+    """The progress line (from the chunk's host metrics): epochs done, the loss over seeds, steps/s
+    and the time left at that pace."""
+    loss = host["loss"][:, -1]
+    median = lambda k: float(np.nanmedian(host[k][:, -1]))
     steps_per_s = chunk_epochs * plan.step_cfg.num_blocks / max(seconds, 1e-9)
     eta_s = (plan.epochs - epoch) * plan.step_cfg.num_blocks / steps_per_s
     log.info(
@@ -193,14 +195,21 @@ def log_chunk(epoch: int, plan: Plan, metrics: dict, state, chunk_epochs: int, s
     )
 
 
+def checkpoint_due(epoch: int, total: int, run: config_lib.RunConfig, since_last_s: float) -> bool:
+    """Whether to checkpoint after `epoch` of `total`: at the end; else every `run.checkpoint_every`
+    epochs once `run.checkpoint_min_s` seconds have passed since the last checkpoint (or the start).
+    On two cores the writer's 0.1 CPU-second per save slows training, and a short run loses little."""
+    return epoch == total or (epoch % run.checkpoint_every == 0 and since_last_s >= run.checkpoint_min_s)
+
+
 def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock):
-    """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`; the final state."""
+    """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`: `(final state, checkpoints written)`."""
     rows = read_metrics(metrics_path, start)
     lines = [json.dumps(row) for row in rows]  # each row serialized once: the file is rewritten per chunk
     writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), rows)
     compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
     key, hyper = train_lib.compile_key(plan.step_cfg), train_lib.hyperparameters(plan.step_cfg)
-    epoch = start
+    epoch, saves, last_save = start, 0, time.perf_counter()
     while epoch < plan.epochs:
         n = min(cfg.run.log_every, plan.epochs - epoch)
         if n not in compiled:
@@ -211,29 +220,33 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
             state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper))
         chunk_s = clock.last
         with clock.phase("metrics"):
-            new = metric_rows(metrics, epoch, plan.step_cfg)
+            host = {k: np.asarray(v) for k, v in metrics.items()}  # one transfer; no device op after it
+            new = metric_rows(host, epoch, plan.step_cfg)
             lines += [json.dumps(row) for row in new]
             ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
             for writer in writers:
                 writer.write(new)
         epoch += n
-        if epoch % cfg.run.checkpoint_every == 0 or epoch == plan.epochs:
+        if checkpoint_due(epoch, plan.epochs, cfg.run, time.perf_counter() - last_save):
             with clock.phase("checkpoint"):
                 meta = {"epoch": epoch, "fingerprint": plan.fingerprint, "config": plan.recorded_config}
                 ckpts.save(epoch, state._asdict(), meta | clock.trained(), params=train_lib.model_params(state))
-        log_chunk(epoch, plan, metrics, state, n, chunk_s)
+            saves, last_save = saves + 1, time.perf_counter()
+        log_chunk(epoch, plan, host, state, n, chunk_s)
     for writer in writers:
         writer.close()
-    return state
+    return state, saves
 
 
-def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, step_cfg: train_lib.StepConfig,
-          fingerprint: str, clock: PhaseClock, is_this_run) -> tuple[train_lib.TrainState, dict]:
-    """Train `train.seeds` models as one program, checkpointing into `out_dir` and resuming from it
-    (its checkpoints' meta accepted by `is_this_run`).
+def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_lib.Checkpoints,
+          step_cfg: train_lib.StepConfig, fingerprint: str, clock: PhaseClock,
+          is_this_run) -> tuple[train_lib.TrainState, dict]:
+    """Train `train.seeds` models as one program into `out_dir`, checkpointing into `ckpts` and
+    resuming from it (its checkpoints' meta accepted by `is_this_run`).
 
     Returns the stacked final state (host arrays) and how it ran (devices, steps per epoch, the
-    epoch it resumed at); `clock` gets the phases' seconds.
+    epoch it resumed at); `clock` gets the phases' seconds. The last checkpoint may still be
+    being written: `ckpts.close()` waits for it.
     """
     clock.seconds.setdefault("compile", 0.0)
     clock.seconds.setdefault("train", 0.0)
@@ -242,14 +255,12 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, step_cfg: trai
         windows = device_windows(dataset, run_plan)
         with clock.phase("init"):
             state = fresh_state(cfg, step_cfg)
-        ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, CHECKPOINTS))
         with clock.phase("restore"):
             state, start, meta = resume(run_plan, ckpts, state, out_dir, is_this_run)
         if meta is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
             clock.add_trained(meta)
         state = devices_lib.shard_seeds(state, run_plan.mesh)
-        state = train_chunks(cfg, run_plan, state, windows, start, ckpts, os.path.join(out_dir, METRICS), clock)
-        ckpts.close()
+        state, saves = train_chunks(cfg, run_plan, state, windows, start, ckpts, os.path.join(out_dir, METRICS), clock)
         host_state = jax.tree.map(np.asarray, state)
-    info = {"devices": int(run_plan.mesh.size), "steps_per_epoch": step_cfg.num_blocks}
+    info = {"devices": int(run_plan.mesh.size), "steps_per_epoch": step_cfg.num_blocks, "checkpoints": saves}
     return host_state, info | ({} if meta is None else {"resumed_at_epoch": start})

@@ -26,7 +26,7 @@ from tcblran_studies import control_grid, control_iterations, control_report
 from helpers import cli
 
 TINY = {"train": {"seeds": 2, "epochs": 10}, "model": {"hidden": 16, "ensemble": "median"}, "peers": ["dmdc"],
-        "run": {"log_every": 5, "checkpoint_every": 5}}
+        "run": {"log_every": 5, "checkpoint_every": 5, "checkpoint_min_s": 0}}
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import run as run_lib
 
 GOLDEN_OVERRIDES = {"train": {"seeds": 2, "epochs": 60}, "model": {"hidden": 16}, "peers": ["dmdc"],
-                    "run": {"log_every": 30, "checkpoint_every": 30, "devices": 1, "batching": "vmap"}}
+                    "run": {"log_every": 30, "checkpoint_every": 30, "checkpoint_min_s": 0, "devices": 1, "batching": "vmap"}}
 FINAL_LOSS = [0.011754958890378475, 0.043704282492399216]  # per seed, epoch 59
 TEST_ERROR = {"mean": 0.5469892525128033, "median": 0.4474556227448584, "min": 0.32023284382562167,
               "max": 1.0272229297221083}

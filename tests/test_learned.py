@@ -26,7 +26,7 @@ from tcblran_jax.data import DataError
 from tests.helpers import REPO
 
 TINY = {"train": {"seeds": 2, "epochs": 10}, "model": {"hidden": 16}, "peers": ["dmdc"],
-        "run": {"log_every": 5, "checkpoint_every": 5}}
+        "run": {"log_every": 5, "checkpoint_every": 5, "checkpoint_min_s": 0}}
 
 
 @pytest.fixture(scope="module")

@@ -88,7 +88,7 @@ def test_a_resumed_stage_sweeps_only_the_systems_still_missing_runs(tmp_path, mo
 
 @pytest.mark.slow
 def test_the_command_chooses_reports_and_resumes(tmp_path):
-    tiny = ["+debug=small", "train.epochs=2", "train.steps=null", "run.log_every=2", "run.checkpoint_every=2"]
+    tiny = ["+debug=small", "train.epochs=2", "train.steps=null", "run.log_every=2", "run.checkpoint_every=2", "run.checkpoint_min_s=0"]
     args = [f"out={tmp_path}", "systems=[pendulum]", "noises=[clean]", f"train_overrides={json.dumps(tiny)}"]
     proc = cli("experiments.protocol", *args, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -20,6 +20,7 @@ from tcblran_jax import run as run_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax import train as train_lib
+from tcblran_jax import trainer as trainer_lib
 
 # a tiny problem for the mechanics: 16 samples, 4 observation channels, batches of 4 (4 blocks)
 SPEC = model_lib.ModelSpec(obs_dim=4, input_dim=1, latent_dim=3, hidden=8, depth=2)
@@ -225,6 +226,25 @@ def test_checkpoint_keeps_at_most_max_to_keep(state3, tmp_path):
     np.testing.assert_array_equal(restored["x"], small["x"])
     ckpts.close()
 
+
+def test_checkpoint_due_every_so_many_epochs_but_not_too_often():
+    run = config_lib.RunConfig(checkpoint_every=100, checkpoint_min_s=10.0)
+    assert [e for e in range(50, 650, 50) if trainer_lib.checkpoint_due(e, 600, run, since_last_s=11.0)] == [
+        100, 200, 300, 400, 500, 600]
+    assert [e for e in range(50, 650, 50) if trainer_lib.checkpoint_due(e, 600, run, since_last_s=9.0)] == [600]
+    assert trainer_lib.checkpoint_due(100, 600, dataclasses.replace(run, checkpoint_min_s=0.0), since_last_s=0.0)
+
+
+
+@pytest.mark.parametrize("min_s, epochs", [(0.0, [5, 10]), (3600.0, [10])])
+def test_a_run_checkpoints_at_most_so_often(tmp_path, min_s, epochs):
+    cfg = config_lib.to_config({"train": {"seeds": 1, "epochs": 10}, "model": {"hidden": 8}, "peers": [],
+                                "run": {"log_every": 5, "checkpoint_every": 5, "checkpoint_min_s": min_s}})
+    run_lib.train_and_evaluate(cfg, str(tmp_path))
+    timing = ckpt_lib.read_json(str(tmp_path / "timing.json"))
+    ckpts = ckpt_lib.Checkpoints(str(tmp_path / "checkpoints"))
+    assert (timing["checkpoints"], ckpts.all_epochs()) == (len(epochs), epochs)
+    ckpts.close()
 
 # ------------------------------------------------- learning-rate schedule
 

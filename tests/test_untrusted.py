@@ -31,7 +31,7 @@ from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError, noise_variance
 
 TINY = {"train": {"seeds": 2, "epochs": 10}, "model": {"hidden": 16}, "peers": ["dmdc"],
-        "run": {"log_every": 5, "checkpoint_every": 5}}
+        "run": {"log_every": 5, "checkpoint_every": 5, "checkpoint_min_s": 0}}
 
 
 def tiny(**sections) -> config_lib.Config:

@@ -8,4 +8,5 @@ model:
 run:
   log_every: 5
   checkpoint_every: 5
+  checkpoint_min_s: 0  # every 5 epochs however quick: the resume tests need mid-run checkpoints
 peers: [dmdc]

@@ -2,7 +2,7 @@
 
 `python -m experiments.benchmark [quick=true] [json=PATH]` runs `run` and `write`. The parts live
 beside it: `chunk` (step times), `real_loop` (the real run and the default run's start-up),
-`grid`, `memory`, `pytorch`, `profile` (a `jax.profiler` trace of the real loop) and `targets` (issue
+`grid`, `memory`, `pytorch`, `loop_profile` (a `jax.profiler` trace of the real loop) and `targets` (issue
 15's). Every number comes from the real code paths: settings composed from `conf/` by Hydra, data from `run_lib.build_dataset`,
 the compiled `train.run_chunk` placed and configured as `trainer.train` does (`trainer.plan`,
 `trainer.device_windows`), and `run_lib.train_and_evaluate` itself, with the trainer's own phase
@@ -22,7 +22,7 @@ from tcblran_bench.chunk import measure_steps
 from tcblran_bench.grid import measure_grid, project_grid, shape_key, step_classes
 from tcblran_bench.instruments import cpu_meter, machine_info, rss_mb
 from tcblran_bench.memory import memory_subprocess
-from tcblran_bench.profile import profile_config, profiled_run
+from tcblran_bench.loop_profile import profile_config, profiled_run
 from tcblran_bench.pytorch import torch_reference, torch_step
 from tcblran_bench.real_loop import real_run, startup_probe
 from tcblran_bench.report import format_report

@@ -7,6 +7,7 @@ import os
 import subprocess
 
 from tcblran_bench.settings import Setting
+from tcblran_jax.config import ConfigError
 
 
 def torch_step(python: str, setting: Setting, seeds: int) -> dict:
@@ -21,5 +22,12 @@ def torch_step(python: str, setting: Setting, seeds: int) -> dict:
 
 
 def torch_reference(python: str, script: str, *args: str) -> dict:
-    """A PyTorch script of the step run in the Python `python` with `args` (its JSON on stdout)."""
-    return json.loads(subprocess.run([python, script, *args], check=True, capture_output=True, text=True).stdout)
+    """A PyTorch script of the step run in the Python `python` with `args` (its JSON on stdout).
+
+    Isolated (`-I`): the script's folder is not on its path, so no module beside it shadows one
+    that torch imports. A failure is one line naming the script and its last line of stderr."""
+    proc = subprocess.run([python, "-I", script, *args], capture_output=True, text=True)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}"])[-1]
+        raise ConfigError(f"{script} failed in {python}: {last}")
+    return json.loads(proc.stdout)

@@ -119,7 +119,7 @@ class Checkpoints:
         self._pending = self._writer.submit(self._write, epoch, items)
 
     def _write(self, epoch: int, items: dict) -> None:
-        with jax.profiler.TraceAnnotation("checkpoint:write"):  # seen by tcblran_bench.profile
+        with jax.profiler.TraceAnnotation("checkpoint:write"):  # seen by tcblran_bench.loop_profile
             self._manager.save(epoch, args=ocp.args.Composite(**items), force=True)
             self._manager.wait_until_finished()
             step = self._step_dir(epoch)

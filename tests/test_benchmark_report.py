@@ -2,6 +2,7 @@
 
 import json
 import os
+import sys
 
 import pytest
 
@@ -66,3 +67,24 @@ def test_the_plan_takes_what_the_command_line_gives_over_the_quick_defaults():
     assert plan.seeds == (3,) and plan.min_calls == 7
     assert plan.chunk_epochs == QUICK.chunk_epochs and plan.min_steps == QUICK.min_steps
     assert benchmark.make_plan(_command_line()) == Plan()
+
+
+def test_a_failing_pytorch_script_is_one_line(tmp_path):
+    from tcblran_bench.pytorch import torch_reference
+
+    script = tmp_path / "step.py"
+    script.write_text("import sys, json\nif sys.argv[1] == 'ok':\n    print(json.dumps({'ms': 1.5}))\n"
+                      "else:\n    raise SystemExit('no torch here')\n")
+    assert torch_reference(sys.executable, str(script), "ok") == {"ms": 1.5}
+    with pytest.raises(ConfigError, match=r"step.py failed in .*: no torch here$"):
+        torch_reference(sys.executable, str(script), "bad")
+
+
+def test_a_module_beside_the_pytorch_script_shadows_nothing(tmp_path):
+    # torch_step.py runs as a script from tcblran_bench/; a 'profile.py' there once broke torch's import of cProfile
+    from tcblran_bench.pytorch import torch_reference
+
+    (tmp_path / "profile.py").write_text("raise ImportError('the shadowing module was imported')\n")
+    script = tmp_path / "step.py"
+    script.write_text("import cProfile, json\nprint(json.dumps({'ok': True}))\n")
+    assert torch_reference(sys.executable, str(script)) == {"ok": True}

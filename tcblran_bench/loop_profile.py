@@ -102,9 +102,9 @@ def kernel_kind(name: str) -> str:
 def summarize(lines: dict[str, list[Event]], steps: int) -> dict:
     """The profile of one traced run: `lines` maps each thread to its events; `steps` is the
     number of optimiser steps the trace's `train` phases ran."""
-    events = [e for line in lines.values() for e in line]
+    events = {e for line in lines.values() for e in line}  # a span seen on two lines counts once
     phases = collections.defaultdict(list)
-    for a, b, name in events:
+    for a, b, name in sorted(events):
         if name.startswith(PHASE):
             phases[name[len(PHASE):]].append((a, b))
     train = phases.get("train", [])

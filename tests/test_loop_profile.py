@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tcblran_bench import profile
+from tcblran_bench import loop_profile as profile
 
 
 def test_union_and_clipping_match_a_mask():

@@ -100,9 +100,13 @@ class Checkpoints:
     digest could not be written there: hence the thread.)
     """
 
-    def __init__(self, directory: str, max_to_keep: int | None = 2):
+    def __init__(self, directory: str, max_to_keep: int | None = 2, read_only: bool = False):
+        """`read_only`: a reader, which neither creates the folder nor removes the half-written saves
+        a killed run left; only the run's writer does (orbax removes them in the background, and two
+        managers doing so at once raced on the same files)."""
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=max_to_keep, enable_async_checkpointing=False, cleanup_tmp_directories=True
+            max_to_keep=None if read_only else max_to_keep, enable_async_checkpointing=False,
+            cleanup_tmp_directories=not read_only, read_only=read_only, create=not read_only,
         )
         self._writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
         self._pending: concurrent.futures.Future | None = None

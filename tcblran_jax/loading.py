@@ -83,7 +83,7 @@ def restore_params(run_dir: str, spec: model_lib.ModelSpec, num_seeds: int):
     folder = os.path.join(run_dir, ckpt_lib.CHECKPOINTS)
     if not os.path.isdir(folder):  # checked first: opening a checkpoint manager would create it
         raise ConfigError(f"run_dir={run_dir!r} has no checkpoint")
-    ckpts = ckpt_lib.Checkpoints(folder)
+    ckpts = ckpt_lib.Checkpoints(folder, read_only=True)
     try:
         epoch = ckpts.latest_epoch()
         if epoch is None:

@@ -123,7 +123,7 @@ def restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like: train_lib.TrainSt
 def check_resumable(cfg: config_lib.Config, out_dir: str, is_this_run) -> None:
     """Refuse, before anything is written, a folder whose checkpoints this run may not continue:
     any without `run.resume=true`, another config's with it (`is_this_run(meta)` false)."""
-    ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, CHECKPOINTS))
+    ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, CHECKPOINTS), read_only=True)
     try:
         latest = ckpts.latest_epoch()
         if latest is None:

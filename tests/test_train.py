@@ -236,6 +236,26 @@ def test_checkpoint_due_every_so_many_epochs_but_not_too_often():
 
 
 
+def test_a_reader_changes_nothing_in_the_checkpoint_folder(tmp_path):
+    missing = tmp_path / "missing"
+    reader = ckpt_lib.Checkpoints(str(missing), read_only=True)
+    assert reader.latest_epoch() is None and not missing.exists()
+    reader.close()
+    writer = ckpt_lib.Checkpoints(str(tmp_path / "ck"))
+    writer.save(1, {"x": np.arange(3.0)}, {"epoch": 1})
+    writer.close()
+    half_written = tmp_path / "ck" / "2.orbax-checkpoint-tmp-7"  # what a run killed mid-save leaves
+    half_written.mkdir()
+    reader = ckpt_lib.Checkpoints(str(tmp_path / "ck"), read_only=True)
+    assert reader.all_epochs() == [1]
+    reader.close()
+    assert half_written.is_dir()
+    writer = ckpt_lib.Checkpoints(str(tmp_path / "ck"))
+    writer.save(3, {"x": np.arange(3.0)}, {"epoch": 3})
+    writer.close()
+    assert not half_written.exists()
+
+
 @pytest.mark.parametrize("min_s, epochs", [(0.0, [5, 10]), (3600.0, [10])])
 def test_a_run_checkpoints_at_most_so_often(tmp_path, min_s, epochs):
     cfg = config_lib.to_config({"train": {"seeds": 1, "epochs": 10}, "model": {"hidden": 8}, "peers": [],

@@ -21,8 +21,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from experiments.control import ControlSettings, setting
-from tcblran_jax.cli import invocation, one_line_config_errors, refuse_bad_input
-from tcblran_jax.config import ConfigError
+from tcblran_jax.cli import check_choices, invocation, one_line_config_errors, refuse_bad_input
 from tcblran_studies import control_grid
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 
@@ -45,14 +44,6 @@ class ControlGridConfig:
 ConfigStore.instance().store(name="control_grid_schema", node=ControlGridConfig)
 
 
-def check_choices(cfg) -> None:
-    """Refuse an unknown system, noise level, regime or task in one line."""
-    for name, allowed in _CHOICES.items():
-        unknown = [v for v in cfg[name] if v not in allowed]
-        if unknown or not cfg[name]:
-            raise ConfigError(f"{name}={list(cfg[name])}: expected one or more of {list(allowed)}")
-
-
 def settings_maker(control: ControlSettings):
     """`make(task, train_u_max)`: the study setting of a task from the command's `control` section."""
     return lambda task, u_max: setting(dataclasses.replace(control, task=task), u_max)
@@ -71,7 +62,7 @@ def train(cfg, regime: str) -> None:
 
 def run(cfg) -> str:
     """The command: train what is missing, study every run, write the summary; its Markdown."""
-    check_choices(cfg)
+    check_choices(cfg, _CHOICES)
     make_setting = settings_maker(OmegaConf.to_object(cfg.control))
     make_setting(control_grid.TASKS[0], 1.0)  # bad control values are refused before any training
     command = invocation("experiments.control_grid")

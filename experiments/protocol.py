@@ -19,8 +19,7 @@ import dataclasses
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import invocation, one_line_config_errors, refuse_bad_input
-from tcblran_jax.config import ConfigError
+from tcblran_jax.cli import check_choices, invocation, one_line_config_errors, refuse_bad_input
 from tcblran_studies import protocol
 from tcblran_studies.grid import NOISES, SYSTEMS
 
@@ -40,13 +39,6 @@ class ProtocolConfig:
 ConfigStore.instance().store(name="protocol_schema", node=ProtocolConfig)
 
 
-def check_choices(systems, noises) -> None:
-    """Refuse an unknown system or noise level in one line."""
-    unknown = sorted(set(systems) - set(SYSTEMS)) + sorted(set(noises) - set(NOISES))
-    if unknown or not systems or not noises:
-        raise ConfigError(f"unknown or no system or noise {unknown}; choose from {list(SYSTEMS)} and {list(NOISES)}")
-
-
 @one_line_config_errors
 @hydra.main(config_path="conf_tools", config_name="protocol", version_base="1.3")
 @refuse_bad_input
@@ -54,7 +46,7 @@ def main(cfg) -> None:
     systems, noises, overrides = list(cfg.systems), list(cfg.noises), list(cfg.train_overrides)
     select, report_seeds = tuple(cfg.select_seeds), tuple(cfg.report_seeds)
     protocol.check_seeds(select, report_seeds)
-    check_choices(systems, noises)
+    check_choices(cfg, {"systems": SYSTEMS, "noises": NOISES})
     command = invocation("experiments.protocol")
     candidates = {name: protocol.model_overrides(name, systems) for name in protocol.CANDIDATES}
     protocol.run_sweeps(cfg.out, "select", candidates, systems, noises, select, "validation", overrides)

@@ -29,6 +29,7 @@ from tcblran_bench.report import format_report
 from tcblran_bench.settings import QUICK, SETTINGS, Plan, compose, prepare
 from tcblran_bench.targets import check_targets
 from tcblran_jax import trainer as trainer_lib
+from tcblran_jax.cli import check_choices
 from tcblran_jax.config import ConfigError
 
 PARTS = ("real", "profile", "grid", "memory", "startup")  # what skip=[...] may leave out
@@ -57,10 +58,7 @@ class BenchmarkConfig:
 
 def check(cfg) -> None:
     """Refuse a bad choice in one line."""
-    for name, value, allowed in (("settings", cfg.settings, SETTINGS), ("batching", cfg.batching, ("vmap", "map")),
-                                 ("skip", cfg.skip, PARTS)):
-        if value is not None and (set(value) - set(allowed) or (name != "skip" and not value)):
-            raise ConfigError(f"{name}={list(value)}: expected one or more of {list(allowed)}")
+    check_choices(cfg, {"settings": SETTINGS, "batching": ("vmap", "map"), "skip": PARTS}, may_be_empty=("skip",))
     if cfg.seeds is not None and not (cfg.seeds and min(cfg.seeds) >= 1):
         raise ConfigError(f"seeds={list(cfg.seeds)}: positive seed counts, e.g. [1,2,5,10,20]")
     for name in ("chunk_epochs", "min_steps", "min_calls", "real_epochs"):

@@ -22,6 +22,15 @@ def one_line(err: BaseException | str) -> str:
     return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
 
 
+def check_choices(values, allowed: dict, may_be_empty=()) -> None:
+    """Refuse, in one line, a list option (`values[name]`, None: its default) that names a choice
+    outside `allowed[name]`, or none at all unless `name` is in `may_be_empty`."""
+    for name, choices in allowed.items():
+        value = values[name]
+        if value is not None and ([v for v in value if v not in choices] or not (value or name in may_be_empty)):
+            raise ConfigError(f"{name}={list(value)}: expected one or more of {list(choices)}")
+
+
 def invocation(module: str) -> str:
     """This process's command line as `python -m MODULE ARGS`, shell-quoted: what a study records."""
     return shlex.join(["python", "-m", module, *sys.argv[1:]])

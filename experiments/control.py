@@ -20,7 +20,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import folder, loading
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import check_counts, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_jax.choices import Split
 from tcblran_jax.control import MPC, Solver, Task
@@ -64,10 +64,7 @@ ConfigStore.instance().store(name="control_schema", node=ControlCommand)
 
 def setting(c: ControlSettings, train_u_max: float) -> study_lib.Setting:
     """The study's setting from the command's `control` section."""
-    for name in ("num_ics", "steps", "seeds"):
-        value = getattr(c, name)
-        if value is not None and value < 1:
-            raise ConfigError(f"control.{name}={value} must be >= 1 (or null: all)")
+    check_counts(c, ("num_ics", "steps", "seeds"), prefix="control.", null_means="all")
     mpc = MPC(**{k: getattr(c, k) for k in _MPC if k != "u_max"}, u_max=train_u_max if c.u_max is None else c.u_max)
     return study_lib.Setting(Task(c.task), mpc, snr_db=c.snr_db, num_ics=c.num_ics, steps=c.steps, seeds=c.seeds,
                              split=Split(c.split))

@@ -14,7 +14,7 @@ import dataclasses
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import invocation, one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import check_counts, invocation, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import control_iterations
 
@@ -39,9 +39,7 @@ def run(cfg) -> str:
     counts = sorted(set(cfg.iterations))
     if len(counts) < 2 or counts[0] < 1:
         raise ConfigError(f"iterations={list(cfg.iterations)}: expected two or more counts >= 1")
-    for name in ("num_ics", "seeds"):
-        if getattr(cfg, name) < 1:
-            raise ConfigError(f"{name}={getattr(cfg, name)} must be >= 1")
+    check_counts(cfg, ("num_ics", "seeds"))
     rows = control_iterations.measure(list(cfg.runs), counts, num_ics=cfg.num_ics, seeds=cfg.seeds)
     command = invocation("experiments.control_iterations")
     return control_iterations.write(cfg.out, rows, command)

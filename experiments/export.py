@@ -21,7 +21,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import export, folder, loading
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import check_counts, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 
 
@@ -47,8 +47,7 @@ def write(cfg) -> str:
     """Export the run of `cfg.run_dir` as `cfg.format`; the path written."""
     if OmegaConf.is_missing(cfg, "run_dir"):
         raise ConfigError("missing argument run_dir=...")
-    if cfg.num_steps < 1:
-        raise ConfigError(f"num_steps={cfg.num_steps} must be >= 1")
+    check_counts(cfg, ("num_steps",))
     output = cfg.output or os.path.join(cfg.run_dir, f"model.{cfg.format}")
     folder.check_output(output, (os.path.join(cfg.run_dir, loading.RESULTS),))
     model = loading.load_run(cfg.run_dir)

@@ -29,7 +29,7 @@ from tcblran_bench.report import format_report
 from tcblran_bench.settings import QUICK, SETTINGS, Plan, compose, prepare
 from tcblran_bench.targets import check_targets
 from tcblran_jax import trainer as trainer_lib
-from tcblran_jax.cli import check_choices
+from tcblran_jax.cli import check_choices, check_counts
 from tcblran_jax.config import ConfigError
 
 PARTS = ("real", "profile", "grid", "memory", "startup")  # what skip=[...] may leave out
@@ -61,9 +61,7 @@ def check(cfg) -> None:
     check_choices(cfg, {"settings": SETTINGS, "batching": ("vmap", "map"), "skip": PARTS}, may_be_empty=("skip",))
     if cfg.seeds is not None and not (cfg.seeds and min(cfg.seeds) >= 1):
         raise ConfigError(f"seeds={list(cfg.seeds)}: positive seed counts, e.g. [1,2,5,10,20]")
-    for name in ("chunk_epochs", "min_steps", "min_calls", "real_epochs"):
-        if cfg[name] is not None and cfg[name] < 1:
-            raise ConfigError(f"{name}={cfg[name]} must be >= 1")
+    check_counts(cfg, ("chunk_epochs", "min_steps", "min_calls", "real_epochs"))
 
 
 def make_plan(cfg) -> Plan:

@@ -31,6 +31,15 @@ def check_choices(values, allowed: dict, may_be_empty=()) -> None:
             raise ConfigError(f"{name}={list(value)}: expected one or more of {list(choices)}")
 
 
+def check_counts(values, names, prefix: str = "", null_means: str = "") -> None:
+    """Refuse, in one line, a count option `values.NAME` below 1 (None is its default: allowed)."""
+    for name in names:
+        value = getattr(values, name)
+        if value is not None and value < 1:
+            null = f" (or null: {null_means})" if null_means else ""
+            raise ConfigError(f"{prefix}{name}={value} must be >= 1{null}")
+
+
 def invocation(module: str) -> str:
     """This process's command line as `python -m MODULE ARGS`, shell-quoted: what a study records."""
     return shlex.join(["python", "-m", module, *sys.argv[1:]])

@@ -1,8 +1,9 @@
 """A profile of the real training loop: where its seconds go, from a `jax.profiler` trace.
 
-The run (`run_lib.train_and_evaluate`, in a fresh process) is traced with the Python tracer off.
-The trainer's phases are `TraceAnnotation`s named `phase:NAME` (`trainer.PhaseClock`), the
-checkpoint writer's saves `checkpoint:write`. From the trace this module measures:
+The run (`run_lib.train_and_evaluate`, in a fresh process: `real_loop.timed_run`) is traced with
+the Python tracer off. The trainer's phases are `TraceAnnotation`s named `phase:NAME`
+(`trainer.PhaseClock`), the checkpoint writer's saves `checkpoint:write`. From the trace this
+module measures:
 
 - how busy the devices are inside the `train` phase (a host stall shows as idle device time);
 - how long the checkpoint writer ran while the devices trained (it shares the cores);
@@ -17,34 +18,18 @@ from __future__ import annotations
 import collections
 import dataclasses
 import glob
-import json
 import os
 import re
-import subprocess
-import sys
 import tempfile
 
-from omegaconf import OmegaConf
-
-from tcblran_bench.settings import REPO
+from tcblran_bench.real_loop import timed_run
 from tcblran_jax import config as config_lib
-from tcblran_jax import run as run_lib
 from tcblran_jax import trainer as trainer_lib
 
 Event = tuple[int, int, str]  # start ns, end ns, name
 PHASE, WRITER = "phase:", "checkpoint:write"
 KERNEL = re.compile(r"^[a-z][a-z0-9_\-]*(\.\d+)?$")  # an HLO instruction's name ('dot.12', 'ynn_fusion')
 DEVICE_LINE = "tf_XLAPjRtCpuClient"  # on CPU, one such thread per host device runs its executions
-
-TRACED_RUN = """
-import experiments, json, sys, jax
-from tcblran_jax import config, run
-options = jax.profiler.ProfileOptions()
-options.python_tracer_level = 0
-jax.profiler.start_trace(sys.argv[3], profiler_options=options)
-run.train_and_evaluate(config.to_config(json.load(open(sys.argv[1]))), sys.argv[2])
-jax.profiler.stop_trace()
-"""
 
 
 def union_ns(intervals) -> int:
@@ -152,16 +137,10 @@ def profile_config(cfg: config_lib.Config, epochs: int) -> config_lib.Config:
 
 
 def profiled_run(cfg: config_lib.Config) -> dict:
-    """`run_lib.train_and_evaluate` of `cfg` traced in a fresh process (persistent cache as the
-    caller's environment has it), summarized; with the run's own `timing.json`. The trace slows
-    every kernel, so its shares and counts are what it measures, not its seconds."""
-    with tempfile.TemporaryDirectory(prefix="tcblran-profile-") as tmp:
-        path, run_dir, trace_dir = (os.path.join(tmp, name) for name in ("config.json", "run", "trace"))
-        with open(path, "w") as f:
-            json.dump(OmegaConf.to_container(OmegaConf.structured(cfg)), f)
-        subprocess.run([sys.executable, "-c", TRACED_RUN, path, run_dir, trace_dir], cwd=REPO, check=True,
-                       capture_output=True)
-        with open(os.path.join(run_dir, run_lib.TIMING)) as f:
-            timing = json.load(f)
+    """`run_lib.train_and_evaluate` of `cfg` traced in a fresh process (`real_loop.timed_run`),
+    summarized; with the run's own `timing.json`. The trace slows every kernel, so its shares and
+    counts are what it measures, not its seconds."""
+    with tempfile.TemporaryDirectory(prefix="tcblran-profile-") as trace_dir:
+        timing, _ = timed_run(cfg, trace_dir=trace_dir)
         steps = trainer_lib.num_epochs(cfg, timing["steps_per_epoch"]) * timing["steps_per_epoch"]
         return summarize(read_trace(trace_dir), steps) | {"timing": timing}

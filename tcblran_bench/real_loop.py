@@ -24,23 +24,31 @@ def num_chunks(r: config_lib.RunConfig, epochs: int) -> int:
 
 
 RUN_IN_SUBPROCESS = """
-import experiments, json, sys
+import experiments, json, sys, jax
 from tcblran_jax import config, run
+traced = len(sys.argv) > 3
+if traced:  # a jax.profiler trace into sys.argv[3], the Python tracer off
+    options = jax.profiler.ProfileOptions()
+    options.python_tracer_level = 0
+    jax.profiler.start_trace(sys.argv[3], profiler_options=options)
 run.train_and_evaluate(config.to_config(json.load(open(sys.argv[1]))), sys.argv[2])
+if traced:
+    jax.profiler.stop_trace()
 """
 
 
-def timed_run(cfg: config_lib.Config) -> tuple[dict, float]:
+def timed_run(cfg: config_lib.Config, trace_dir: str | None = None) -> tuple[dict, float]:
     """`run_lib.train_and_evaluate` of `cfg` in a fresh process (as a user runs it; inside this
     one, after the step measurements, VdP trained 20 % slower), into a temporary folder, cold
-    (this process's environment has the persistent cache off): `(its timing.json, wall s)`."""
+    (this process's environment has the persistent cache off), traced into `trace_dir` if given:
+    `(its timing.json, wall s)`."""
     with tempfile.TemporaryDirectory(prefix="tcblran-bench-") as tmp:
         path = os.path.join(tmp, "config.json")
         with open(path, "w") as f:
             json.dump(OmegaConf.to_container(OmegaConf.structured(cfg)), f)
         run_dir = os.path.join(tmp, "run")
-        _, total = timed(subprocess.run, [sys.executable, "-c", RUN_IN_SUBPROCESS, path, run_dir], cwd=REPO,
-                         check=True, capture_output=True)
+        command = [sys.executable, "-c", RUN_IN_SUBPROCESS, path, run_dir, *([trace_dir] if trace_dir else [])]
+        _, total = timed(subprocess.run, command, cwd=REPO, check=True, capture_output=True)
         return json.loads(read_text(os.path.join(run_dir, run_lib.TIMING))), total
 
 

@@ -235,7 +235,6 @@ def test_checkpoint_due_every_so_many_epochs_but_not_too_often():
     assert trainer_lib.checkpoint_due(100, 600, dataclasses.replace(run, checkpoint_min_s=0.0), since_last_s=0.0)
 
 
-
 def test_a_reader_changes_nothing_in_the_checkpoint_folder(tmp_path):
     missing = tmp_path / "missing"
     reader = ckpt_lib.Checkpoints(str(missing), read_only=True)
@@ -262,9 +261,10 @@ def test_a_run_checkpoints_at_most_so_often(tmp_path, min_s, epochs):
                                 "run": {"log_every": 5, "checkpoint_every": 5, "checkpoint_min_s": min_s}})
     run_lib.train_and_evaluate(cfg, str(tmp_path))
     timing = ckpt_lib.read_json(str(tmp_path / "timing.json"))
-    ckpts = ckpt_lib.Checkpoints(str(tmp_path / "checkpoints"))
+    ckpts = ckpt_lib.Checkpoints(str(tmp_path / "checkpoints"), read_only=True)
     assert (timing["checkpoints"], ckpts.all_epochs()) == (len(epochs), epochs)
     ckpts.close()
+
 
 # ------------------------------------------------- learning-rate schedule
 

@@ -22,7 +22,8 @@ def run_dir(tmp_path_factory):
 @pytest.mark.parametrize("module, key", [("experiments.predict", "run_dir"), ("experiments.export", "run_dir"),
                                          ("experiments.protocol", "select_seeds"), ("experiments.ablate", "compare"),
                                          ("experiments.data_seeds", "grids"), ("experiments.beyond", "dry_run"),
-                                         ("experiments.benchmark", "torch_python")])
+                                         ("experiments.benchmark", "torch_python"),
+                                         ("experiments.control", "allow_target")])
 def test_help_names_the_command_and_its_keys(module, key):
     proc = cli(module, "--help", timeout=120)
     assert proc.returncode == 0 and proc.stdout.startswith(f"python -m {module} [key=value ...]")

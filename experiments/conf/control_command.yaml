@@ -3,14 +3,11 @@
 defaults:
   - control_schema
   - control: track
+  - tool
   - override hydra/job_logging: stdout
   - _self_
 
 hydra:
-  run:
-    dir: .
-  output_subdir: null
-  job_logging:
-    loggers:
-      jax._src.xla_bridge:
-        level: WARNING
+  # tool.yaml (what every command shares) lives with the other commands' configs.
+  searchpath:
+    - pkg://experiments.conf_tools

@@ -12,7 +12,6 @@ import experiments  # noqa: F401  (host devices, before JAX starts)
 import dataclasses
 import logging
 import os
-import pathlib
 from typing import Optional
 
 import hydra
@@ -70,8 +69,9 @@ def setting(c: ControlSettings, train_u_max: float) -> study_lib.Setting:
                              split=Split(c.split))
 
 
-def run(cfg) -> list[str]:
-    """The command: study `cfg.run_dir` on `cfg.control` and write its files; the paths written."""
+def run(cfg) -> tuple[list[str], str]:
+    """The command: study `cfg.run_dir` on `cfg.control` and write its files; the paths written and
+    the study's Markdown."""
     if OmegaConf.is_missing(cfg, "run_dir"):
         raise ConfigError("missing argument run_dir=...")
     results = loading.read_results(cfg.run_dir)
@@ -86,8 +86,8 @@ def run(cfg) -> list[str]:
 @hydra.main(config_path="conf", config_name="control_command", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
-    paths = run(cfg)
-    print(pathlib.Path(paths[1]).read_text())
+    paths, text = run(cfg)
+    print(text)
     log.info("wrote %s", ", ".join(paths))
 
 

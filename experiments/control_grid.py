@@ -11,7 +11,6 @@ Everything resumes: trained runs and finished studies are reused. `control.*` va
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
 import dataclasses
-import pathlib
 import subprocess
 import sys
 import time
@@ -73,8 +72,7 @@ def run(cfg) -> str:
         runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises))
         for task in cfg.tasks:
             control_grid.run_studies(cfg.out, regime, task, runs, make_setting)
-    control_grid.write_summary(cfg.out, command, time.perf_counter() - t0)
-    return pathlib.Path(cfg.out, "control_summary.md").read_text()
+    return control_grid.write_summary(cfg.out, command, time.perf_counter() - t0)[1]
 
 
 @one_line_config_errors

@@ -96,7 +96,8 @@ def summary_table(rows: dict) -> str:
     return markdown_table(header, lines)
 
 
-def write_summary(out: str, command: str, wall_s: float | None) -> dict:
+def write_summary(out: str, command: str, wall_s: float | None) -> tuple[dict, str]:
+    """`out/control_summary.{json,md}` of every study under `out`; the summary and its Markdown."""
     rows = summary(out)
     studies_s = sum(r["studies_wall_s"] for r in rows.values())
     doc = {"command": command, "wall_s": wall_s, "studies_wall_s": studies_s, "machine": cpu_model(), "settings": rows}
@@ -106,4 +107,4 @@ def write_summary(out: str, command: str, wall_s: float | None) -> dict:
             f"relative to no control (1 = no better than doing nothing, 0 = perfect). This command: {fmt(wall_s)} s; "
             f"the studies it found: {fmt(studies_s)} s, on {cpu_model()}; input-bound violations in all loops: {violations}.\n\n{summary_table(rows)}\n")
     ckpt_lib.write_atomic(os.path.join(out, "control_summary.md"), text)
-    return doc
+    return doc, text

@@ -45,13 +45,14 @@ def table(results: dict) -> str:
     return f"### {title}\n\n" + markdown_table(HEADER, method_rows(results)) + "\n" + note
 
 
-def write_study(out_dir: str, results: dict, trajectories: dict, reference: np.ndarray) -> list[str]:
-    """Write the study's JSON, Markdown and figure into `out_dir`; the paths written."""
+def write_study(out_dir: str, results: dict, trajectories: dict, reference: np.ndarray) -> tuple[list[str], str]:
+    """Write the study's JSON, Markdown and figure into `out_dir`; the paths written and the Markdown."""
     os.makedirs(out_dir, exist_ok=True)
     figure = [str(p) for p in closed_loop_figure(results, trajectories, reference, os.path.join(out_dir, FIGURE))]
-    ckpt_lib.write_atomic(os.path.join(out_dir, TABLE), table(results))
+    text = table(results)
+    ckpt_lib.write_atomic(os.path.join(out_dir, TABLE), text)
     ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)  # last: its presence marks the study done
-    return [os.path.join(out_dir, RESULTS), os.path.join(out_dir, TABLE), *figure]
+    return [os.path.join(out_dir, RESULTS), os.path.join(out_dir, TABLE), *figure], text
 
 
 def closed_loop_figure(results: dict, trajectories: dict, reference: np.ndarray, stem: str):

@@ -158,8 +158,9 @@ def _trajectory_figure(runs: dict, system: str, fig_dir: str, allowed_targets=()
                                  title=f"{system}: one test IC, clean training data")
 
 
-def write_report(out_dir: str, *, wall_s: float | None = None, command: str = "", allowed_targets=()) -> dict:
-    """Aggregate `out_dir/runs/*` into `out_dir/summary.{json,md}` and `out_dir/figures/`."""
+def write_report(out_dir: str, *, wall_s: float | None = None, command: str = "", allowed_targets=()) -> tuple[dict, str]:
+    """Aggregate `out_dir/runs/*` into `out_dir/summary.{json,md}` and `out_dir/figures/`; the
+    summary and its Markdown."""
     runs = load_runs(os.path.join(out_dir, "runs"))
     table = summarize_runs(runs)
     fig_paths = figures(runs, os.path.join(out_dir, "figures"), allowed_targets)
@@ -172,8 +173,9 @@ def write_report(out_dir: str, *, wall_s: float | None = None, command: str = ""
           f"training behind the runs, summed: {fmt(train_s)} s\n",
           "Time-averaged relative error over the evaluation ICs x seeds, `mean / median (± std of the seed means)`;",
           "seeds that diverged in training are excluded and counted.\n", summary_table(table), ""]
-    ckpt_lib.write_atomic(os.path.join(out_dir, "summary.md"), "\n".join(md) + "\n")
-    return summary
+    text = "\n".join(md) + "\n"
+    ckpt_lib.write_atomic(os.path.join(out_dir, "summary.md"), text)
+    return summary, text
 
 
 def report_dir(sweep_dir: str) -> str:
@@ -198,7 +200,7 @@ class WriteReport(Callback):
         overrides = list(config.hydra.overrides.task)
         targets = tuple(o.partition("=")[2] for o in overrides if o.lstrip("+").startswith("system._target_="))
         out = report_dir(config.hydra.sweep.dir)
-        summary = write_report(out, wall_s=time.perf_counter() - self._t0, allowed_targets=targets,
-                               command=invocation("experiments.reproduce"))
-        print(open(os.path.join(out, "summary.md")).read())
+        summary, text = write_report(out, wall_s=time.perf_counter() - self._t0, allowed_targets=targets,
+                                     command=invocation("experiments.reproduce"))
+        print(text)
         print(f"wrote {out}/summary.json, {out}/summary.md and {len(summary['figures'])} figure files")

@@ -44,8 +44,8 @@ def _command(run_dir, out, **control):
 
 @pytest.mark.slow  # trains a run and compiles six closed loops (about a minute on 2 cores)
 def test_the_study_scores_every_controller_and_writes_its_files(run_dir, tmp_path):
-    paths = command.run(_command(run_dir, str(tmp_path / "track")))
-    assert all(os.path.isfile(p) for p in paths)
+    paths, text = command.run(_command(run_dir, str(tmp_path / "track")))
+    assert all(os.path.isfile(p) for p in paths) and text == pathlib.Path(paths[1]).read_text()
     with open(tmp_path / "track" / control_report.RESULTS) as f:
         results = json.load(f)
     methods = results["methods"]
@@ -70,10 +70,11 @@ def test_the_grid_summary_reads_the_studies(run_dir, tmp_path):
     assert {"oracle", "edmdc", "bilinear_edmd"} <= methods[0] and not methods[1] & {"oracle", "edmdc", "bilinear_edmd"}
     assert "the first run trained on the same data" in pathlib.Path(
         control_grid.study_dir(out, "paper", runs[1], "regulate"), control_report.TABLE).read_text()
-    doc = control_grid.write_summary(out, "test", 1.0)
+    doc, text = control_grid.write_summary(out, "test", 1.0)
     assert list(doc["settings"]) == ["paper/pendulum/clean/regulate"]
     assert set(doc["settings"]["paper/pendulum/clean/regulate"]["methods"]) == methods[0]  # the anchors, once
-    assert "| paper | regulate | pendulum | clean |" in pathlib.Path(out, "control_summary.md").read_text()
+    assert text == pathlib.Path(out, "control_summary.md").read_text()
+    assert "| paper | regulate | pendulum | clean |" in text
 
 
 def test_the_grid_command_passes_its_control_section_to_every_study():

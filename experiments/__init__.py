@@ -16,7 +16,18 @@ STARTED = _time.perf_counter()  # the process's start of work: timing.json's sta
 
 from tcblran_studies.machine import usable_cores  # noqa: E402
 
-CONF_DIR = _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "conf")  # the Hydra configs, installed with the package
+
+
+def _conf_dir() -> str:
+    """The one config tree: an installed wheel carries the top-level `conf/` as `experiments/conf`
+    (pyproject's package-dir); a clone reads `conf/` beside `experiments/`."""
+    here = _os.path.dirname(_os.path.abspath(__file__))
+    installed, clone = _os.path.join(here, "conf"), _os.path.join(_os.path.dirname(here), "conf")
+    return installed if _os.path.isfile(_os.path.join(installed, "config.yaml")) else clone
+
+
+CONF_DIR = _conf_dir()  # the Hydra configs of experiments.run and experiments.reproduce
+TOOLS_DIR = _os.path.join(CONF_DIR, "tools")  # the other commands' configs
 
 if "xla_force_host_platform_device_count" not in _os.environ.get("XLA_FLAGS", ""):
     _count = max(1, min(usable_cores(), 8))

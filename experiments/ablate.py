@@ -33,7 +33,7 @@ ConfigStore.instance().store(name="ablate_schema", node=AblateConfig)
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="ablate", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="ablate", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     runs = report.load_runs(os.path.join(cfg.out, "runs"))

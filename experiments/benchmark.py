@@ -25,7 +25,7 @@ ConfigStore.instance().store(name="benchmark_schema", node=benchmark.BenchmarkCo
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="benchmark", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="benchmark", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     benchmark.write(benchmark.run(cfg), cfg.json)

@@ -35,7 +35,7 @@ ConfigStore.instance().store(name="benchmark_control_schema", node=BenchmarkCont
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="benchmark_control", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="benchmark_control", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     if OmegaConf.is_missing(cfg, "run_dir"):

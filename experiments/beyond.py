@@ -12,6 +12,8 @@ VdP, whose paper length is 2400 steps, data seeds 0-2), the consistency term swi
 (`conf/experiment/NAME.yaml`), so its runs record which variant they are.
 """
 
+import experiments
+
 import dataclasses
 import shlex
 import subprocess
@@ -87,7 +89,7 @@ ConfigStore.instance().store(name="beyond_schema", node=BeyondConfig)
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="beyond", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="beyond", version_base="1.3")
 def main(cfg) -> None:
     for step in commands():
         print("+ python -m " + shlex.join(step), flush=True)

@@ -83,7 +83,7 @@ def run(cfg) -> tuple[list[str], str]:
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf", config_name="control_command", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="control_command", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     paths, text = run(cfg)

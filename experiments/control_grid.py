@@ -76,7 +76,7 @@ def run(cfg) -> str:
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="control_grid", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="control_grid", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     print(run(cfg))

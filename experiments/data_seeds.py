@@ -32,7 +32,7 @@ ConfigStore.instance().store(name="data_seeds_schema", node=DataSeedsConfig)
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="data_seeds", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="data_seeds", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     runs = data_seeds.collect(list(cfg.grids))

@@ -59,7 +59,7 @@ def write(cfg) -> str:
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="export", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="export", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     logging.getLogger("tcblran_jax").info("wrote %s", write(cfg))

@@ -40,7 +40,7 @@ def arguments(cfg) -> dict:
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="predict", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="predict", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     inference.run(arguments(cfg))

@@ -40,7 +40,7 @@ ConfigStore.instance().store(name="protocol_schema", node=ProtocolConfig)
 
 
 @one_line_config_errors
-@hydra.main(config_path="conf_tools", config_name="protocol", version_base="1.3")
+@hydra.main(config_path=experiments.TOOLS_DIR, config_name="protocol", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
     systems, noises, overrides = list(cfg.systems), list(cfg.noises), list(cfg.train_overrides)

@@ -15,7 +15,7 @@ import hydra
 from experiments.run import task
 from tcblran_jax.cli import one_line_config_errors
 
-main = one_line_config_errors(hydra.main(config_path="conf", config_name="reproduce", version_base="1.3")(task))
+main = one_line_config_errors(hydra.main(config_path=experiments.CONF_DIR, config_name="reproduce", version_base="1.3")(task))
 
 if __name__ == "__main__":
     main()

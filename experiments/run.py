@@ -53,7 +53,7 @@ def error_vs_time(results: dict, out_dir: str) -> None:
     plots.run_error_vs_time(results, os.path.join(out_dir, "error_vs_time"))
 
 
-main = one_line_config_errors(hydra.main(config_path="conf", config_name="config", version_base="1.3")(task))
+main = one_line_config_errors(hydra.main(config_path=experiments.CONF_DIR, config_name="config", version_base="1.3")(task))
 
 if __name__ == "__main__":
     main()

@@ -37,7 +37,7 @@ PARTS = ("real", "profile", "grid", "memory", "startup")  # what skip=[...] may 
 
 @dataclasses.dataclass
 class BenchmarkConfig:
-    """The command line (`experiments/conf_tools/benchmark.yaml`); None: the plan's default."""
+    """The command line (`conf/tools/benchmark.yaml`); None: the plan's default."""
 
     quick: bool = False  # fewer seeds, steps and epochs: checks the harness
     settings: list[str] = dataclasses.field(default_factory=lambda: list(SETTINGS))

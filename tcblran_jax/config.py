@@ -140,7 +140,7 @@ def same_named(cls, source, **given):
 
 
 def register() -> None:
-    """Register the schema (so `experiments/conf/config.yaml` composes onto it) and `noise_label`."""
+    """Register the schema (so `conf/config.yaml` composes onto it) and `noise_label`."""
     from hydra.core.config_store import ConfigStore
 
     ConfigStore.instance().store(name="schema", node=Config)

@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-import os
-
 import jax
 import pytest
 
+from experiments import CONF_DIR  # the one config tree (as every command, this sets XLA's host devices)
+
 # Implicit rank promotion hides shape bugs (an (N,) array silently broadcast against (N, 1)).
 jax.config.update("jax_numpy_rank_promotion", "raise")
-
-# The installed configs, found without importing `experiments` (which would set XLA's host devices).
-CONF_DIR = os.path.join(importlib.util.find_spec("experiments").submodule_search_locations[0], "conf")
 
 
 @pytest.fixture

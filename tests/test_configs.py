@@ -58,6 +58,20 @@ def test_every_experiment_file_is_checked():
     assert _group("experiment") == set(EXPERIMENTS)
 
 
+def test_the_top_level_conf_is_the_one_tree_and_the_wheel_lists_every_folder_of_it():
+    import tomllib
+
+    from tests.helpers import REPO
+
+    assert CONF_DIR == os.path.join(REPO, "conf") and not os.path.exists(os.path.join(REPO, "experiments", "conf"))
+    with open(os.path.join(REPO, "pyproject.toml"), "rb") as f:
+        setuptools = tomllib.load(f)["tool"]["setuptools"]
+    assert setuptools["package-dir"] == {"experiments.conf": "conf"}
+    folders = {"experiments." + os.path.relpath(root, REPO).replace(os.sep, ".") for root, _, _ in os.walk(CONF_DIR)
+               if "__pycache__" not in root}
+    assert folders == {p for p in setuptools["packages"] if p.startswith("experiments.conf")}
+
+
 @pytest.mark.parametrize("name", sorted(EXPERIMENTS))
 def test_an_experiment_sets_its_option_and_records_its_name(compose, name):
     field, value = EXPERIMENTS[name]

@@ -6,8 +6,3 @@ defaults:
   - tool
   - override hydra/job_logging: stdout
   - _self_
-
-hydra:
-  # tool.yaml (what every command shares) lives with the other commands' configs.
-  searchpath:
-    - pkg://experiments.conf_tools

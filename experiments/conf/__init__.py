@@ -1,1 +1,0 @@
-"""Hydra configs of the entry points (a package so Hydra finds them installed)."""

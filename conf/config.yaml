@@ -7,16 +7,21 @@ defaults:
   - model: tcblran
   - train: default
   - optional table: ${system}_${noise}_${model}
+  - override hydra/job_logging: delayed
   - _self_
 
 # One folder per run, named by what it holds (noise_label: clean, 20db, 10db, ...): the run's
 # files, Hydra's .hydra/ and the job log together. Set it with hydra.run.dir=DIR.
+# Hydra writes nothing there before the run owns the folder, so a refused process changes nothing:
+# the run writes .hydra/ itself once the folder is its own (experiments.run), and the job log is
+# opened at its first line, after that (hydra/job_logging: delayed).
 hydra:
   run:
     dir: outputs/${system.name}_${noise_label:${noise.snr_db}}_${model.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${system.name}_${noise_label:${noise.snr_db}}_${model.name}
+  output_subdir: null
   job:
     chdir: false
   job_logging:

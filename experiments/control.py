@@ -75,8 +75,10 @@ def run(cfg) -> tuple[list[str], str]:
     if OmegaConf.is_missing(cfg, "run_dir"):
         raise ConfigError("missing argument run_dir=...")
     results = loading.read_results(cfg.run_dir)
-    out = cfg.out or os.path.join(cfg.run_dir, f"control_{cfg.control.task}")
-    folder.check_output(os.path.join(out, control_report.RESULTS), (os.path.join(cfg.run_dir, loading.RESULTS),))
+    default = os.path.join(cfg.run_dir, f"control_{cfg.control.task}")  # the one place in a run folder it may write
+    out = cfg.out or default
+    folder.check_output(os.path.join(out, control_report.RESULTS), (os.path.join(cfg.run_dir, loading.RESULTS),),
+                        default=os.path.join(default, control_report.RESULTS))
     s = setting(cfg.control, float(results["config"]["system"]["u_max"]))
     study, trajectories, reference = study_lib.study(cfg.run_dir, s, tuple(cfg.allow_target))
     return control_report.write_study(out, study, trajectories, reference)

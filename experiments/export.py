@@ -5,7 +5,9 @@
 
 `format=npz` holds the weights, `A`, `B`, the scaler and a JSON spec; `format=jax` a serialized
 predict function, raw `y0 (N, n)` and `u (N, num_steps, m)` (float32) to `(S, N, num_steps+1, n)`,
-that a process with only `jax` installed calls (shapes in the `.json` beside it).
+that a process with only `jax` installed calls (shapes in the `.json` beside it). Another
+`output=PATH` than the default lies in no run folder; an existing file, the default's too, is
+replaced only with `overwrite=true`.
 """
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
@@ -34,7 +36,8 @@ class Format(enum.StrEnum):
 class ExportConfig:
     run_dir: str = MISSING  # a finished run's folder
     format: Format = Format.npz
-    output: Optional[str] = None  # default: run_dir/model.npz or run_dir/model.jax
+    output: Optional[str] = None  # default: run_dir/model.npz or run_dir/model.jax (elsewhere: in no run folder)
+    overwrite: bool = False  # replace an existing output
     num_steps: int = 250  # format=jax: the prediction horizon K the function is traced for
     batch: Optional[int] = None  # format=jax: a fixed N (default: any N)
     debug: bool = False
@@ -43,14 +46,26 @@ class ExportConfig:
 ConfigStore.instance().store(name="export_schema", node=ExportConfig)
 
 
+def files(output: str, fmt: Format) -> tuple[str, ...]:
+    """The files an export to `output` writes: `format=jax` adds its `.json` sidecar."""
+    return (output, output + ".json") if fmt == Format.jax else (output,)
+
+
 def write(cfg) -> str:
     """Export the run of `cfg.run_dir` as `cfg.format`; the path written."""
     if OmegaConf.is_missing(cfg, "run_dir"):
         raise ConfigError("missing argument run_dir=...")
     check_counts(cfg, ("num_steps",))
-    output = cfg.output or os.path.join(cfg.run_dir, f"model.{cfg.format}")
-    folder.check_output(output, (os.path.join(cfg.run_dir, loading.RESULTS),))
+    default = os.path.join(cfg.run_dir, f"model.{cfg.format}")
+    output = cfg.output or default
+    for path, documented in zip(files(output, cfg.format), files(default, cfg.format)):
+        folder.check_output(path, (os.path.join(cfg.run_dir, loading.RESULTS),), default=documented)
+        folder.check_new(path, cfg.overwrite)
     model = loading.load_run(cfg.run_dir)
+    if model.diverged_seeds:
+        logging.getLogger("tcblran_jax").warning(
+            "seeds %s diverged in training: the export keeps them, flagged in its diverged array (a loaded model's "
+            "ensembles leave them out)", model.diverged_seeds)
     if cfg.format == Format.npz:
         export.export_npz(model, output)
     else:

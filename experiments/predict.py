@@ -4,7 +4,8 @@
 
 `IN.npz` holds raw initial observations `y0 (N, n)` and inputs `u (N, K, m)`; `OUT.npz` gets
 `y (S, N, K+1, n)` for the S seeds, `y_mean` and `y_median (N, K+1, n)` over the seeds that did
-not diverge, `seeds_in_mean` and `warnings`, in the same raw units as the input.
+not diverge, `seeds_in_mean` and `warnings`, in the same raw units as the input. `OUT.npz` may lie
+in no run folder, and an existing one is replaced only with `overwrite=true`.
 """
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
@@ -24,7 +25,8 @@ from tcblran_jax.config import ConfigError
 class PredictConfig:
     run_dir: str = MISSING  # a finished run's folder
     input: str = MISSING  # IN.npz
-    output: str = MISSING  # OUT.npz (not the input, not in a run folder in use)
+    output: str = MISSING  # OUT.npz (not the input, not in a run folder)
+    overwrite: bool = False  # replace an existing OUT.npz
     debug: bool = False  # tracebacks instead of one-line errors
 
 
@@ -32,11 +34,11 @@ ConfigStore.instance().store(name="predict_schema", node=PredictConfig)
 
 
 def arguments(cfg) -> dict:
-    """The three paths; a missing one is a `ConfigError` naming it."""
+    """The three paths and `overwrite`; a missing path is a `ConfigError` naming it."""
     missing = [k for k in ("run_dir", "input", "output") if OmegaConf.is_missing(cfg, k)]
     if missing:
         raise ConfigError(f"missing argument(s) {[k + '=...' for k in missing]}")
-    return {k: cfg[k] for k in ("run_dir", "input", "output")}
+    return {k: cfg[k] for k in ("run_dir", "input", "output", "overwrite")}
 
 
 @one_line_config_errors

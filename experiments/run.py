@@ -1,23 +1,32 @@
 """Train and evaluate one configuration into one folder: `python -m experiments.run system=vdp noise=20db`.
 
-This file is intentionally kept short: all logic lives in `tcblran_jax.run`.
+This file is intentionally kept short: all logic lives in `tcblran_jax.run`. Hydra writes nothing
+into the folder before the run owns it (conf/config.yaml: no `hydra.output_subdir`, a job log opened
+at its first line); the run writes Hydra's record `.hydra/` itself once the folder is its own, so a
+refused process changes nothing there.
 """
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
+import copy
 import dataclasses
 import os
 
 import hydra
 import jax
 from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf, read_write
 
+from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
 from tcblran_studies import plots
 
 config_lib.register()
+
+FIGURE = "error_vs_time"  # the run's figure: FIGURE.png and FIGURE.pdf
+RECORD = ".hydra"  # Hydra's record of the job, as Hydra names it
 
 
 def concurrent_jobs(launcher) -> int | None:
@@ -43,14 +52,41 @@ def share_cores(cfg: config_lib.Config) -> config_lib.Config:
 @refuse_bad_input
 def task(cfg) -> None:
     """Train and evaluate one composed config into Hydra's output folder (also `experiments.reproduce`'s jobs)."""
+    record = hydra_record(cfg)
     typed = share_cores(config_lib.validate(config_lib.to_config(cfg)))
     out_dir = HydraConfig.get().runtime.output_dir  # hydra.run.dir, or the sweep's subdir
-    run_lib.train_and_evaluate(typed, out_dir, figures=error_vs_time, started=experiments.STARTED)
+    own = (f"{FIGURE}.png", f"{FIGURE}.pdf", RECORD, *job_log(out_dir))
+    run_lib.train_and_evaluate(typed, out_dir, figures=error_vs_time, started=experiments.STARTED, own=own,
+                               on_claim=lambda folder: write_record(record, folder))
+
+
+def hydra_record(task_cfg) -> dict[str, str]:
+    """Hydra's record of this job, `{file: text}`, as Hydra writes it into `.hydra/`: the task's
+    config, Hydra's own (saying `output_subdir: .hydra`, where it is) and the task's overrides."""
+    hydra_cfg = copy.deepcopy(HydraConfig.instance().cfg)
+    with read_write(hydra_cfg.hydra):
+        hydra_cfg.hydra.output_subdir = RECORD
+    return {"config.yaml": OmegaConf.to_yaml(task_cfg), "hydra.yaml": OmegaConf.to_yaml(hydra_cfg),
+            "overrides.yaml": OmegaConf.to_yaml(hydra_cfg.hydra.overrides.task)}
+
+
+def write_record(record: dict[str, str], out_dir: str) -> None:
+    """Write `hydra_record`'s files into `out_dir/.hydra/` (once the run owns the folder)."""
+    for name, text in record.items():
+        ckpt_lib.write_atomic(os.path.join(out_dir, RECORD, name), text)
+
+
+def job_log(out_dir: str) -> tuple[str, ...]:
+    """The name of Hydra's job log where it goes into `out_dir` (`run.log`); none otherwise."""
+    path = OmegaConf.select(HydraConfig.get(), "job_logging.handlers.file.filename", default=None)
+    if path is None or os.path.dirname(os.path.abspath(path)) != os.path.abspath(out_dir):
+        return ()
+    return (os.path.basename(path),)
 
 
 def error_vs_time(results: dict, out_dir: str) -> None:
     """The run's figure: the error against time, per seed and for the ensemble."""
-    plots.run_error_vs_time(results, os.path.join(out_dir, "error_vs_time"))
+    plots.run_error_vs_time(results, os.path.join(out_dir, FIGURE))
 
 
 main = one_line_config_errors(hydra.main(config_path=experiments.CONF_DIR, config_name="config", version_base="1.3")(task))

@@ -3,17 +3,30 @@
 from __future__ import annotations
 
 import concurrent.futures
+import errno
 import hashlib
 import json
 import logging
 import os
+import re
 import shutil
+import socket
 import tempfile
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from tcblran_jax.failures import WriteFailed
+
+# Orbax reports through absl's logger: every save at INFO, read-only readers at WARNING, a failed
+# write at ERROR with a traceback. What matters reaches the caller as an exception, which this
+# module turns into one line of its own (`WriteFailed`).
+logging.getLogger("absl").setLevel(logging.CRITICAL)
+
+STORAGE_ERRORS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EIO}  # the storage, not the input
+WHAT_TO_DO = "free space (or raise the file-size or quota limit) and run again; a run resumes with run.resume=true"
 
 
 def write_atomic(path: str, text: str) -> None:
@@ -22,10 +35,20 @@ def write_atomic(path: str, text: str) -> None:
 
 
 def write_bytes_atomic(path: str, data: bytes) -> None:
-    """Write `data` to `path` through a temporary file, fsync and a rename."""
+    """Write `data` to `path` through a temporary file, fsync and a rename.
+
+    The temporary file `.tmp-PID@HOST-...NAME` beside `path` names its writer, so a later write of
+    the same file removes those whose writer died (`kill -9`) instead of leaving them behind. A
+    full disk or a file-size limit is a `WriteFailed` naming the file.
+    """
     directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    name = os.path.basename(path)
+    try:
+        os.makedirs(directory, exist_ok=True)
+        remove_stale_temporaries(directory, name)
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f"{_TMP}{os.getpid()}@{_host()}-", suffix=name)
+    except OSError as err:
+        raise _storage_failure(err, path) from None
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; a result file gets the usual permissions
         with os.fdopen(fd, "wb") as f:
@@ -33,10 +56,52 @@ def write_bytes_atomic(path: str, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError):
+            raise _storage_failure(err, path) from None
         raise
+
+
+_TMP = ".tmp-"
+_WRITER = re.compile(r"\.tmp-(\d+)@([^-/]+)-")
+
+
+def _host() -> str:
+    return re.sub(r"[^A-Za-z0-9.]", "_", socket.gethostname()) or "host"
+
+
+def remove_stale_temporaries(directory: str, name: str) -> list[str]:
+    """Remove the temporary files of `name` in `directory` left by a writer of this host that no
+    longer runs; the paths removed."""
+    removed = []
+    for entry in os.listdir(directory):
+        match = _WRITER.match(entry)
+        if match and entry.endswith(name) and match[2] == _host() and not _alive(int(match[1])):
+            try:
+                os.unlink(os.path.join(directory, entry))
+                removed.append(os.path.join(directory, entry))
+            except FileNotFoundError:  # another writer cleaned it first
+                pass
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _storage_failure(err: OSError, path: str) -> OSError:
+    """A storage error as a `WriteFailed` naming `path`; any other `OSError` unchanged."""
+    if err.errno in STORAGE_ERRORS:
+        return WriteFailed(err.errno, f"cannot write {path}: {os.strerror(err.errno)}; {WHAT_TO_DO}")
+    return err
 
 
 def _umask() -> int:
@@ -76,6 +141,18 @@ def folder_digest(folder: str) -> str:
             with open(path, "rb") as f:
                 h.update(hashlib.sha256(f.read()).digest())
     return h.hexdigest()
+
+
+def _orbax_storage_failure(err: Exception, directory: str) -> WriteFailed | None:
+    """Orbax's (tensorstore's) error for a failed write, which names the OS error only in its text
+    (`[os_error_code='28']`), as a `WriteFailed`; None for any other error."""
+    if isinstance(err, OSError):
+        failure = _storage_failure(err, directory)
+        return failure if isinstance(failure, WriteFailed) else None
+    code = re.search(r"os_error_code='?(\d+)", str(err))
+    if code is None or int(code[1]) not in STORAGE_ERRORS:
+        return None
+    return WriteFailed(int(code[1]), f"cannot write a checkpoint in {directory}: {os.strerror(int(code[1]))}; {WHAT_TO_DO}")
 
 
 def _abstract(like: Any) -> Any:
@@ -130,10 +207,17 @@ class Checkpoints:
             write_atomic(os.path.join(step, DIGEST), folder_digest(step))
 
     def wait(self) -> None:
-        """Block until the save in flight is on disk with its digest; raise what it raised."""
+        """Block until the save in flight is on disk with its digest; raise what it raised (a full
+        disk or a file-size limit as a `WriteFailed`)."""
         pending, self._pending = self._pending, None
         if pending is not None:
-            pending.result()
+            try:
+                pending.result()
+            except Exception as err:
+                failure = _orbax_storage_failure(err, str(self._manager.directory))
+                if failure is None:
+                    raise
+                raise failure from None
 
     def _step_dir(self, epoch: int) -> str:
         return os.path.join(str(self._manager.directory), str(epoch))

@@ -6,20 +6,18 @@ import functools
 import logging
 import os
 import shlex
+import signal
 import sys
+import threading
 
-from tcblran_jax.config import ConfigError
+from tcblran_jax import failures
+from tcblran_jax.config import ConfigError, one_line
 from tcblran_jax.data import DataError
 
 EXIT_BAD_INPUT = 2
 # What bad input raises: our own errors, and the file system's refusals (a read-only run folder,
 # a path that is a file where a folder is needed, or the other way round).
 BAD_INPUT = (ConfigError, DataError, PermissionError, IsADirectoryError, NotADirectoryError, FileExistsError)
-
-
-def one_line(err: BaseException | str) -> str:
-    """An error's message on one line (omegaconf's span several)."""
-    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
 
 
 def check_choices(values, allowed: dict, may_be_empty=()) -> None:
@@ -83,20 +81,38 @@ def one_line_config_errors(main):
 
 
 def refuse_bad_input(fn):
-    """Turn bad input (`BAD_INPUT`) into one line `error: ...` on stderr and exit status 2.
+    """Turn bad input (`BAD_INPUT`) into one line `error: ...` on stderr and exit status 2, and a
+    run that could not finish (`failures`: divergence, a full disk, SIGINT or SIGTERM) into one
+    line and its own exit status (1; 130 and 143 for the signals).
 
     Set `TCBLRAN_DEBUG=1` (or pass `run.debug=true`) to see the traceback instead.
     """
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        previous = signal.getsignal(signal.SIGTERM)
+        failures.stop_on_sigterm()
         try:
             return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            _exit_one_line(failures.Stopped(signal.SIGINT, "before it finished (a run resumes from its last "
+                                                           "checkpoint with run.resume=true)"))
         except BAD_INPUT as err:
-            if _debugging():
-                raise
-            logging.getLogger("tcblran_jax").debug("bad input", exc_info=True)
-            print(f"error: {one_line(err)}", file=sys.stderr, flush=True)
-            sys.exit(EXIT_BAD_INPUT)
+            _exit_one_line(err, EXIT_BAD_INPUT)
+        except (failures.RunFailed, failures.WriteFailed, failures.Stopped) as err:
+            _exit_one_line(err, err.exit_status)
+        finally:
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, previous)
 
     return wrapper
+
+
+def _exit_one_line(err: BaseException, status: int | None = None) -> None:
+    """Print `err` as one line `error: ...` and exit with `status` (default `err.exit_status`);
+    under debugging, raise it instead."""
+    if _debugging():
+        raise err
+    logging.getLogger("tcblran_jax").debug("stopped", exc_info=True)
+    print(f"error: {one_line(err)}", file=sys.stderr, flush=True)
+    sys.exit(err.exit_status if status is None else status)

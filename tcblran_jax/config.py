@@ -15,6 +15,7 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from tcblran_jax import limits
 from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Split
 from tcblran_jax.losses import LossWeights
 from tcblran_jax.model import Discretization, ModelSpec
@@ -158,9 +159,40 @@ def to_config(cfg: DictConfig | Config | dict) -> Config:
         raise ConfigError(f"unknown config key(s) {unknown}; see the schema in tcblran_jax/config.py")
     try:
         merged = OmegaConf.merge(OmegaConf.structured(Config), cfg)
+        return OmegaConf.to_object(merged)  # resolves interpolations: a bad one fails here
     except Exception as err:  # omegaconf's own errors name the key
-        raise ConfigError(f"invalid configuration: {err}") from None
-    return OmegaConf.to_object(merged)
+        raise ConfigError(f"invalid configuration: {one_line(err)}") from None
+
+
+def one_line(err: BaseException | str) -> str:
+    """An error's message on one line (omegaconf's span several)."""
+    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
+
+
+def from_record(record) -> Config:
+    """A config a run recorded (results.json, a checkpoint's metadata), read as untrusted data.
+
+    A run records resolved, plain values, so an OmegaConf interpolation in one (`${oc.env:...}`,
+    which reading would resolve: an environment variable, a resolver) is refused before anything
+    is resolved, as is anything `to_config` refuses.
+    """
+    if not isinstance(record, dict):
+        raise ConfigError(f"the recorded config is a {type(record).__name__}, not a mapping")
+    found = _interpolations(record)
+    if found:
+        raise ConfigError(f"the recorded config holds an interpolation at {found[0]}; a run records plain values "
+                          "(is the run folder crafted?)")
+    return to_config(record)
+
+
+def _interpolations(node, prefix: str = "") -> list[str]:
+    """Dotted names of the strings (keys too) under a nested mapping that OmegaConf would resolve."""
+    if isinstance(node, dict):
+        return [k for key, v in node.items()
+                for k in ([f"{prefix}{key}"] if "${" in str(key) else []) + _interpolations(v, f"{prefix}{key}.")]
+    if isinstance(node, (list, tuple)):
+        return [k for i, v in enumerate(node) for k in _interpolations(v, f"{prefix}{i}.")]
+    return [prefix[:-1]] if isinstance(node, str) and "${" in node else []
 
 
 def _unknown_keys(node, schema, prefix: str = "") -> list[str]:
@@ -262,7 +294,70 @@ def validate(cfg: Config) -> Config:
     _need(snr is None or -MAX_SNR_DB <= snr <= MAX_SNR_DB, f"noise.snr_db={snr} must lie in [-{MAX_SNR_DB}, {MAX_SNR_DB}] dB or be null")
     if cfg.system.name != "from_file" or cfg.system.n_train is not None:
         check_window(cfg, cfg.system.n_train, f"the training window system.n_train={cfg.system.n_train}")
+    _validate_sizes(cfg)
     return cfg
+
+
+def _validate_sizes(cfg: Config) -> None:
+    """Refuse sizes beyond `limits`' caps, and a run whose arrays cannot fit the memory budget."""
+    m, d = cfg.model, cfg.data
+    limits.check_cap("model.depth", m.depth, limits.MAX_DEPTH, "hidden layers", ConfigError)
+    limits.check_cap("model.latent_dim", m.latent_dim, limits.MAX_LATENT_DIM, "latent states", ConfigError)
+    limits.check_cap("data.eval_steps", d.eval_steps, limits.MAX_SAMPLES, "samples", ConfigError)
+    if cfg.system.name != "from_file":
+        limits.check_cap("system.num_samples", cfg.system.num_samples, limits.MAX_SAMPLES, "samples", ConfigError)
+    limits.check_memory(_training_parts(cfg) + _data_parts(cfg), "this run", ConfigError)
+
+
+def _channels(cfg: Config) -> int:
+    """The observations' channels: the lift's, or at least 1 for a file (known once it is read)."""
+    return 1 if cfg.system.name == "from_file" else cfg.system.lift_dim
+
+
+def _training_parts(cfg: Config) -> list[limits.Part]:
+    """The seeds' weights and optimiser state, a training step's activations (one input assumed:
+    the system's own count is known once it is built)."""
+    m, t, n = cfg.model, cfg.train, _channels(cfg)
+    horizon = max(m.k_m, m.k_tm)
+    params = limits.model_params(n, 1, m.latent_dim, m.hidden, m.depth)
+    net = f"model.hidden={m.hidden}, model.depth={m.depth}, model.latent_dim={m.latent_dim}"
+    return [
+        limits.Part(f"the weights and AdamW state of train.seeds={t.seeds} networks ({net}; {params} parameters each)",
+                    limits.training_state_bytes(params, t.seeds, t.ema_decay > 0),
+                    "lower model.hidden, model.depth, model.latent_dim or train.seeds"),
+        limits.Part(f"a training step's activations (train.seeds={t.seeds} x train.batch_size={t.batch_size} x "
+                    f"horizon {horizon}; {net})",
+                    limits.activation_bytes(t.seeds, t.batch_size, m.k_m, horizon, m.hidden, m.depth, m.latent_dim),
+                    "lower train.batch_size, model.hidden or model.k_m / model.k_tm"),
+    ]
+
+
+def _data_parts(cfg: Config) -> list[limits.Part]:
+    """The training windows (where `system.n_train` gives their length) and, for a simulated system,
+    its trajectories and the evaluation set with every seed's predictions."""
+    s, d, m, t, n = cfg.system, cfg.data, cfg.model, cfg.train, _channels(cfg)
+    horizon = max(m.k_m, m.k_tm)
+    parts = []
+    if s.n_train is not None:
+        parts.append(limits.Part(
+            f"the training windows (data.train_trajectories={d.train_trajectories} x system.n_train={s.n_train} x "
+            f"{horizon + 1} steps x {n} channels)",
+            limits.windows_bytes(d.train_trajectories * s.n_train, horizon, n, 1),
+            "lower system.n_train or model.k_m / model.k_tm"))
+    if s.name == "from_file":
+        return parts
+    state_dim, extra = len(s.x0), d.train_trajectories - 1
+    simulated = (limits.simulation_bytes(s.num_samples, state_dim, 1, s.lift_dim)
+                 + extra * limits.simulation_bytes(s.n_train, state_dim, 1, s.lift_dim))
+    return parts + [
+        limits.Part(f"the simulated data (system.num_samples={s.num_samples} x system.lift_dim={s.lift_dim}, "
+                    f"data.train_trajectories={d.train_trajectories})", simulated,
+                    "lower system.num_samples or system.lift_dim"),
+        limits.Part(f"the evaluation set and its predictions (train.seeds={t.seeds} x data.num_eval={d.num_eval} x "
+                    f"data.eval_steps={d.eval_steps} x {n} channels)",
+                    limits.evaluation_bytes(t.seeds, d.num_eval, d.eval_steps, n, m.latent_dim, m.hidden),
+                    "lower data.eval_steps, data.num_eval or train.seeds"),
+    ]
 
 
 MAX_SNR_DB = 1000.0  # 10**(snr/10) stays inside float64 (beyond ~3080 dB it overflows)

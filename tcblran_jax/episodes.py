@@ -16,6 +16,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from tcblran_jax import limits
 from tcblran_jax.data import DataError, Dataset, Scaler, gaussian_noise, noise_variance
 from tcblran_jax.files import (INDEXED, OPTIONAL, as_float, check_pair, check_plain_names, check_test, common_step,
                                dt_scalar, finite_episodes, npz_files, numeric, read_npz, time_step, validate_trajectory)
@@ -232,6 +233,16 @@ def _evaluation_set(ep: Episodes, split: str, eval_steps: int, path: str):
     return ep._replace(ys=ep.ys[:-1], us=ep.us[:-1], names=ep.names[:-1]), eval_y, eval_u
 
 
+def _check_windows_memory(train: list, min_samples: int) -> None:
+    """Refuse training episodes whose windows of `min_samples` samples (a run's horizon + 1) cannot
+    fit the memory budget: a file's channels and length are known only once it is read."""
+    samples, (n, m) = sum(y.shape[0] for y, _ in train), (train[0][0].shape[1], train[0][1].shape[1])
+    part = limits.Part(f"the training windows ({samples} samples of data.path x {min_samples} steps x {n + m} channels)",
+                       limits.windows_bytes(samples, min_samples - 1, n, m),
+                       "lower system.n_train or model.k_m / model.k_tm")
+    limits.check_memory([part], "this run", DataError)
+
+
 def file_dataset(
     path: str,
     *,
@@ -253,6 +264,7 @@ def file_dataset(
     ep, eval_y, eval_u = _evaluation_set(full, split, eval_steps, path)
     noisy, variance = noisy_episodes(key, ep.ys, snr_db)
     train = [_first_samples(y, u, n_train, name) for y, u, name in zip(noisy, ep.us, ep.names)]
+    _check_windows_memory(train, min_samples)
     info = {"system": "from_file", "path": os.path.abspath(path), "snr_db": snr_db, "split": str(split),
             "episodes": len(train), "noise_variance": variance}
     if split == "validation":

@@ -25,7 +25,7 @@ from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError, Scaler
 from tcblran_jax.files import read_npz
 from tcblran_jax.learned import FORMAT, LearnedModel
-from tcblran_jax.loading import abstract_params, from_parts, path_name
+from tcblran_jax.loading import abstract_params, check_spec, checked_reencode, from_parts, path_name
 
 
 def export_npz(model: LearnedModel, path: str) -> None:
@@ -94,9 +94,12 @@ def _json_entry(arrays: dict, name: str, label: str) -> dict:
     if name not in arrays or arrays[name].dtype.kind != "U" or arrays[name].ndim != 0:
         raise DataError(f"{label}: no {name!r} JSON string; is it a tcblran model export?")
     try:
-        return json.loads(str(arrays[name][()]))
+        value = json.loads(str(arrays[name][()]))
     except ValueError:
         raise DataError(f"{label}: its {name!r} entry is not valid JSON") from None
+    if not isinstance(value, dict):
+        raise DataError(f"{label}: its {name!r} entry is a JSON {type(value).__name__}, not an object")
+    return value
 
 
 def _spec_of(record: dict, label: str) -> model_lib.ModelSpec:
@@ -104,15 +107,20 @@ def _spec_of(record: dict, label: str) -> model_lib.ModelSpec:
         raise DataError(f"{label}: not a tcblran model export (spec format {record.get('format')!r})")
     try:
         return model_lib.ModelSpec(**{f.name: record[f.name] for f in dataclasses.fields(model_lib.ModelSpec)})
-    except (KeyError, TypeError, ValueError) as err:
-        raise DataError(f"{label}: its spec is incomplete or invalid ({err!r})") from None
+    except KeyError as err:
+        raise DataError(f"{label}: its spec is incomplete (no {err})") from None
+    except (TypeError, ValueError) as err:  # ModelSpec names the field
+        raise DataError(f"{label}: its spec is invalid ({err})") from None
 
 
 def from_arrays(arrays: dict, label: str = "model") -> LearnedModel:
-    """The model that `npz_arrays` wrote; a missing, extra or misshapen array is a `DataError`."""
+    """The model that `npz_arrays` wrote; a missing, extra, misshapen or non-finite array, or a spec
+    beyond `limits`, is a `DataError` (the sizes are checked before anything is built)."""
     record = _json_entry(arrays, "spec", label)
-    spec = _spec_of(record, label)
-    like = abstract_params(spec, int(record.get("num_seeds", 0)))
+    spec, num_seeds = _spec_of(record, label), record.get("num_seeds")
+    check_spec(spec, num_seeds, label)
+    reencode_every = checked_reencode(record.get("reencode_every"), f"{label}: spec reencode_every")
+    like = abstract_params(spec, num_seeds)
     names = [path_name(p) for p, _ in jax.tree_util.tree_flatten_with_path(like)[0]]
     fixed = ["scaler_low", "scaler_span", "diverged", "spec", "config"]
     missing, extra = [k for k in names + fixed[:4] if k not in arrays], sorted(set(arrays) - set(names) - set(fixed))
@@ -121,8 +129,9 @@ def from_arrays(arrays: dict, label: str = "model") -> LearnedModel:
     params = jax.tree_util.tree_unflatten(jax.tree.structure(like), [arrays[k] for k in names])
     config = _json_entry(arrays, "config", label) if "config" in arrays else {}
     scaler = Scaler(arrays["scaler_low"], arrays["scaler_span"])
-    return dataclasses.replace(from_parts(spec, params, scaler, arrays["diverged"], system=record.get("system", ""),
-                                          config=config), reencode_every=record.get("reencode_every"))
+    model = from_parts(spec, params, scaler, arrays["diverged"], system=record.get("system", ""), config=config,
+                       label=label)
+    return dataclasses.replace(model, reencode_every=reencode_every)
 
 
 def load_model(path: str) -> LearnedModel:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import zipfile
 
 import numpy as np
 
@@ -185,15 +186,27 @@ def read_npz(path: str, label: str) -> dict:
     if not os.path.isfile(path):
         raise DataError(f"{label}={path!r}: no such file")
     try:
-        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
-    except Exception as err:  # a corrupt or non-npz file
+        with open(path, "rb") as fh:
+            if not zipfile.is_zipfile(fh):  # numpy would call it pickled data, or return a lone .npy array
+                raise DataError(f"{label}={path!r}: not a readable .npz file: it is not an .npz (zip) archive")
+            fh.seek(0)
+            with np.load(fh, allow_pickle=False) as f:
+                return {k: f[k] for k in f.files}
+    except DataError:
+        raise
+    except Exception as err:  # an unreadable file or a corrupt archive
         raise DataError(f"{label}={path!r}: not a readable .npz file ({err})") from None
 
 
 def npz_files(folder: str) -> list[str]:
-    """The `.npz` files of a folder, in sorted name order (other files and sub-folders are ignored)."""
-    return sorted(f for f in os.listdir(folder) if f.endswith(".npz") and os.path.isfile(os.path.join(folder, f)))
+    """The `.npz` files of a folder, in sorted name order (other files and sub-folders are ignored);
+    a `.npz` name that is a symbolic link to nothing (dangling, or a loop) is a `DataError` naming it."""
+    names = sorted(f for f in os.listdir(folder) if f.endswith(".npz"))
+    for f in names:
+        path = os.path.join(folder, f)
+        if os.path.islink(path) and not os.path.exists(path):
+            raise DataError(f"{path!r}: a symbolic link to nothing (dangling, or a loop); fix or remove it")
+    return [f for f in names if os.path.isfile(os.path.join(folder, f))]
 
 
 def sha256_of(path: str) -> str:

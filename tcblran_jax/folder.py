@@ -1,25 +1,34 @@
-"""A run owns its folder: an exclusive lock while it runs, and no finished run replaced unasked.
+"""A run owns its folder: an exclusive lock while it runs, no finished run replaced unasked, and
+nothing in it touched that the project did not write.
 
 The lock is an advisory OS file lock (`filelock`: `flock` on POSIX, `msvcrt` on Windows) on
 `<folder>/.lock`. The operating system drops it when the process ends, however it ends, so a crash
-leaves no stale lock; `.lock.owner` names the holder (host and PID) for the error message.
+leaves no stale lock; while it is held, `.lock.owner` names the holder (host and PID) for the error
+message.
+
+`manifest.json` lists the entries the project's runs wrote into the folder (`claim`: what a run
+may take and remove). The outputs of predict, export and control go in a run folder only as the
+command's documented default (`check_output`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
-import shutil
 import socket
 
 import filelock
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax.config import ConfigError
+from tcblran_jax.loading import RESULTS
 
 LOCK = ".lock"
 OWNER = ".lock.owner"
+MANIFEST = "manifest.json"  # the entries the project's runs wrote into the folder (see `claim`)
+BOOKKEEPING = (LOCK, OWNER, MANIFEST)  # the folder's own files: never removed, never another's
 
 
 def prepare(out_dir: str) -> None:
@@ -36,17 +45,45 @@ def prepare(out_dir: str) -> None:
 
 @contextlib.contextmanager
 def owned(out_dir: str):
-    """Hold `out_dir`'s lock for the duration; a folder in use by another process is a `ConfigError`."""
+    """Hold `out_dir`'s lock for the duration; a folder in use by another process is a `ConfigError`.
+
+    `.lock.owner` names the holder while it holds the lock; on release what was there before is put
+    back, so a process refused under the lock leaves the folder as it found it.
+    """
     lock = _lock(out_dir)
     try:
         lock.acquire()
     except filelock.Timeout:
         raise ConfigError(f"{out_dir} is in use by another run ({_holder(out_dir)}); wait for it to end") from None
+    except OSError as err:  # e.g. a `.lock` that is a symbolic link: filelock does not follow it
+        raise ConfigError(f"{os.path.join(out_dir, LOCK)} cannot be locked ({err.strerror}); remove it") from None
+    owner = os.path.join(out_dir, OWNER)
+    previous = _read_bytes(owner)
     try:
-        ckpt_lib.write_atomic(os.path.join(out_dir, OWNER), json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+        ckpt_lib.write_atomic(owner, json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
         yield
     finally:
-        lock.release()
+        try:
+            _put_back(owner, previous)
+        finally:
+            lock.release()
+
+
+def _read_bytes(path: str) -> bytes | None:
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        return None
+
+
+def _put_back(path: str, data: bytes | None) -> None:
+    """Make `path` hold `data` again (None: no file)."""
+    if data is None:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+    else:
+        ckpt_lib.write_bytes_atomic(path, data)
 
 
 def in_use(folder: str) -> bool:
@@ -62,17 +99,58 @@ def in_use(folder: str) -> bool:
     return False
 
 
-def check_output(output: str, sources: tuple[str, ...]) -> None:
-    """Refuse an output file that is a folder, would overwrite one of `sources`, or lies in a run
-    folder in use (predict's and export's outputs)."""
+def check_output(output: str, sources: tuple[str, ...], *, default: str | None = None) -> None:
+    """Refuse an output file (predict's, export's, control's) that is a folder, would overwrite one of
+    `sources`, or lies in a run folder, at any depth: one in use, or any other but as the command's
+    documented `default` output."""
     if os.path.isdir(output):
         raise ConfigError(f"output={output!r} is a folder; name a file")
     real = os.path.realpath(output)
     for source in sources:
         if os.path.exists(source) and real == os.path.realpath(source):
             raise ConfigError(f"output={output!r} is also an input; name another file")
-    if in_use(os.path.dirname(os.path.abspath(output))):
+    landing = _landing(output)
+    run = run_folder_of(landing)
+    if run is None:
+        return
+    if in_use(run):
         raise ConfigError(f"output={output!r} lies in a run folder that a run is using")
+    if default is None or landing != _landing(default):
+        raise ConfigError(f"output={output!r} lies in the run folder {run}, which holds only what the project "
+                          "writes there; name a file outside it")
+
+
+def check_new(output: str, overwrite: bool) -> None:
+    """Refuse an `output` that exists (a file or a link) unless `overwrite`: a command replaces a file
+    only when asked to."""
+    if os.path.lexists(output) and not overwrite:
+        raise ConfigError(f"output={output!r} exists; pass overwrite=true to replace it")
+
+
+def _landing(path: str) -> str:
+    """Where a write to `path` lands: its folder's real path (links resolved), then its name (an
+    atomic write replaces a link there, never what it points to)."""
+    return os.path.join(os.path.realpath(os.path.dirname(os.path.abspath(path))), os.path.basename(path))
+
+
+def run_folder_of(path: str) -> str | None:
+    """The run folder that `path` lies in, at any depth: the nearest folder above it holding
+    results.json, a manifest, a held lock's owner record or the project's checkpoints; None if there
+    is none. (A bare `.lock` is no sign: other programs, pytest's temporary folders among them, make
+    one.)"""
+    folder = os.path.dirname(path)
+    while not _is_run_folder(folder):
+        parent = os.path.dirname(folder)
+        if parent == folder:
+            return None
+        folder = parent
+    return folder
+
+
+def _is_run_folder(folder: str) -> bool:
+    if any(os.path.lexists(os.path.join(folder, name)) for name in (RESULTS, MANIFEST, OWNER)):
+        return True
+    return bool(glob.glob(os.path.join(glob.escape(folder), ckpt_lib.CHECKPOINTS, "*", ckpt_lib.DIGEST)))
 
 
 def _lock(folder: str) -> filelock.FileLock:
@@ -83,30 +161,3 @@ def _lock(folder: str) -> filelock.FileLock:
 def _holder(out_dir: str) -> str:
     owner = ckpt_lib.read_json(os.path.join(out_dir, OWNER))
     return f"host {owner['host']}, pid {owner['pid']}" if {"host", "pid"} <= set(owner) else "holder unknown"
-
-
-def claim(out_dir: str, is_this_run, *, results: str, produced: tuple[str, ...], overwrite: bool) -> None:
-    """Make `out_dir` this run's: `overwrite` clears what an earlier run `produced` there; otherwise
-    a finished run (its `results` file) that `is_this_run(record)` rejects, or an unreadable one, is
-    refused.
-
-    A rerun of the same config only re-evaluates the finished run.
-    """
-    if overwrite:
-        for name in produced:
-            target = os.path.join(out_dir, name)
-            if os.path.isdir(target):
-                shutil.rmtree(target)
-            elif os.path.exists(target):
-                os.unlink(target)
-        return
-    path = os.path.join(out_dir, results)
-    if not os.path.exists(path):
-        return
-    try:
-        with open(path) as f:
-            same = is_this_run(json.load(f))
-    except (OSError, ValueError, KeyError, TypeError):
-        raise ConfigError(f"{path} is unreadable; pass run.overwrite=true to replace the run") from None
-    if not same:
-        raise ConfigError(f"{out_dir} holds a finished run of another config; pass run.overwrite=true to replace it")

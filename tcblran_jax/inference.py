@@ -61,7 +61,10 @@ def ensemble_members(y: np.ndarray, diverged: set[int]) -> tuple[list[int], list
 
 
 def run(args: dict) -> dict:
+    """Predict from `args["run_dir"]` on `args["input"]` into `args["output"]`, which may lie in no run
+    folder and is replaced only with `args["overwrite"]`; the arrays written."""
     folder_lib.check_output(args["output"], (args["input"], os.path.join(args["run_dir"], loading.RESULTS)))
+    folder_lib.check_new(args["output"], args.get("overwrite", False))
     model = loading.load_run(args["run_dir"])
     y0, u = load_inputs(args["input"], model.obs_dim, model.input_dim, dt=model.dt)
     y = eval_lib.predict(model.spec, model.params, model.scaler, y0, u, reencode_every=model.reencode_every)

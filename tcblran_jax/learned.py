@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import warnings
 from typing import Any
 
 import jax
@@ -79,6 +80,11 @@ class LearnedModel:
         return self.spec.input_dim
 
     @property
+    def diverged_seeds(self) -> list[int]:
+        """The seeds that diverged in training (kept at their last finite parameters)."""
+        return [s for s, gone in enumerate(self.diverged) if gone]
+
+    @property
     def kept(self) -> tuple[int, ...]:
         """The seeds an ensemble is taken over: those that did not diverge (all if every one did)."""
         return eval_lib.kept_seeds(self.diverged)
@@ -94,19 +100,22 @@ class LearnedModel:
         """Raw `y0 (N, n)` under `u (N, K, m)` -> raw `(S, N, K+1, n)`, or with `ensemble` ("mean",
         "median") `(N, K+1, n)` over the seeds that did not diverge; `y0 (n,)`, `u (K, m)` drop N."""
         how = ensemble_choice(ensemble)
+        y0, u = numeric_argument("y0", y0), numeric_argument("u", u)
         single = check_rollout_inputs(self.spec, np.shape(y0), np.shape(u))
-        if single:
-            y0, u = jnp.asarray(y0)[None], jnp.asarray(u)[None]
-        y = _predict(self, y0, u, how)
-        return y[..., 0, :, :] if single else y
+        y = _predict(self, jnp.asarray(y0)[None], jnp.asarray(u)[None], how) if single else _predict(self, y0, u, how)
+        y = y[..., 0, :, :] if single else y
+        warn_non_finite({"y0": y0, "u": u, "the prediction": y})
+        return y
 
     def encode(self, y):
         """Raw `y (..., n)` -> latents per seed `(S, ..., N_l)`."""
+        y = numeric_argument("y", y)
         _check_last("y", np.shape(y), self.spec.obs_dim, "n")
         return _encode(self, y)
 
     def decode(self, z):
         """Latents per seed `z (S, ..., N_l)` -> raw `(S, ..., n)`."""
+        z = numeric_argument("z", z)
         shape = np.shape(z)
         _check_last("z", shape, self.spec.latent_dim, "N_l")
         if shape[0] != self.num_seeds:
@@ -115,6 +124,7 @@ class LearnedModel:
 
     def step_matrix(self, u):
         """Input `u (..., m)` -> the latent transition matrix per seed `(S, ..., N_l, N_l)`."""
+        u = numeric_argument("u", u)
         _check_last("u", np.shape(u), self.spec.input_dim, "m")
         return _step_matrix(self, u)
 
@@ -196,6 +206,34 @@ def check_rollout_inputs(spec: model_lib.ModelSpec, y0_shape, u_shape) -> bool:
         raise DataError(f"y0 {tuple(y0_shape)} and u {tuple(u_shape)}: expected y0 (N, n={n}) with u (N, K, m={m}), "
                         f"or y0 (n,) with u (K, m)")
     return single
+
+
+def numeric_argument(name: str, x):
+    """`x` as an array of integers or floats (a JAX array, a tracer too, as it is); anything else,
+    such as strings, objects or a ragged nesting, is a `DataError` naming the argument `name`."""
+    if not isinstance(x, jax.Array):
+        try:
+            x = np.asarray(x)
+        except (TypeError, ValueError):
+            raise DataError(f"{name}: not an array of numbers (a ragged nesting?)") from None
+    if not (jnp.issubdtype(x.dtype, jnp.integer) or jnp.issubdtype(x.dtype, jnp.floating)):
+        raise DataError(f"{name}: dtype {x.dtype}, expected an array of numbers")
+    return x
+
+
+def warn_non_finite(arrays: dict) -> None:
+    """A `RuntimeWarning` naming the concrete arrays of `arrays` that hold NaN or Inf (as the
+    predict command warns); tracers, under jit or vmap, are not looked at."""
+    found = [f"{name} has {count}" for name, a in arrays.items()
+             if not isinstance(a, jax.core.Tracer) and (count := _non_finite(a))]
+    if found:
+        warnings.warn(f"NaN or Inf values: {', '.join(found)} (inputs far outside the training data, or a seed's "
+                      f"rollout blew up)", RuntimeWarning, stacklevel=3)
+
+
+def _non_finite(a) -> int:
+    xp = np if isinstance(a, np.ndarray) else jnp  # a NumPy input is counted in its own precision
+    return int(np.size(a) - xp.count_nonzero(xp.isfinite(a)))
 
 
 def _check_last(name: str, shape, size: int, what: str) -> None:

@@ -99,16 +99,20 @@ def _wandb_id(name: str) -> str:
 
 
 WRITERS = {"csv": CSVWriter, "tensorboard": TensorBoardWriter, "wandb": WandbWriter}
+PACKAGES = {"tensorboard": "tensorboardX", "wandb": "wandb"}  # what each writer imports
 
 
 def open_writers(names, out_dir: str, previous_rows: list[dict]) -> list:
     """The writers named in `run.loggers` (besides the always-written jsonl); a missing package is a `ConfigError`."""
     writers = []
     for name in names:
+        name = str(getattr(name, "value", name))  # a `choices.Logger` by its value
         if name == "jsonl":
             continue
         try:
             writers.append(WRITERS[name](out_dir, previous_rows))
         except ImportError as err:
-            raise ConfigError(f"run.loggers: {name!r} needs {err.name!r}: pip install 'tcblran-jax[tracking]'") from None
+            missing = err.name or PACKAGES.get(name, name)
+            raise ConfigError(f"run.loggers: {name} needs the package {missing!r}, which cannot be imported: "
+                              f"pip install 'tcblran-jax[tracking]'") from None
     return writers

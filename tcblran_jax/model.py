@@ -10,6 +10,7 @@ import dataclasses
 import functools
 import enum
 import math
+import numbers
 from typing import Any
 
 import flax.linen as nn
@@ -53,6 +54,9 @@ class Discretization(enum.StrEnum):
     expm = "expm"
 
 
+_LEAST = {"obs_dim": 1, "input_dim": 1, "latent_dim": 1, "hidden": 1, "depth": 0}  # ModelSpec's sizes, their least
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelSpec:
     """The static shape of a model: everything but its parameters (hashable, a jit static)."""
@@ -68,6 +72,7 @@ class ModelSpec:
     b_init_std: float = 0.01
 
     def __post_init__(self):
+        _check_numbers(self)
         if self.discretization not in tuple(Discretization):
             raise ValueError(f"discretization={self.discretization!r}; allowed: {[d.value for d in Discretization]}")
         object.__setattr__(self, "discretization", Discretization(self.discretization))
@@ -79,6 +84,23 @@ class ModelSpec:
     @property
     def decoder(self) -> MLP:
         return MLP(self.latent_dim, self.hidden, self.depth, self.obs_dim)
+
+
+def _check_numbers(spec: ModelSpec) -> None:
+    """Refuse (a one-line `ValueError`) sizes that are not ints of at least `_LEAST`, and a `dt`,
+    `a_scale` or `b_init_std` that is not a finite number (`dt` > 0); store them as int and float."""
+    for name, least in _LEAST.items():
+        value = getattr(spec, name)
+        if not (isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= least):
+            raise ValueError(f"{name}={value!r} must be an int >= {least}")
+        object.__setattr__(spec, name, int(value))
+    for name in ("dt", "a_scale", "b_init_std"):
+        value = getattr(spec, name)
+        if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)):
+            raise ValueError(f"{name}={value!r} must be a finite number")
+        object.__setattr__(spec, name, float(value))
+    if spec.dt <= 0:
+        raise ValueError(f"dt={spec.dt!r} must be > 0")
 
 
 def init_params(spec: ModelSpec, key: jax.Array) -> Params:

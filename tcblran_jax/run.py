@@ -17,10 +17,12 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import claim as claim_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import episodes as episodes_lib
+from tcblran_jax import failures
 from tcblran_jax import files as files_lib
 from tcblran_jax import folder as folder_lib
 from tcblran_jax import loading as loading_lib
@@ -31,10 +33,9 @@ from tcblran_jax import systems as systems_lib
 from tcblran_jax import train as train_lib
 from tcblran_jax import trainer as trainer_lib
 from tcblran_jax import windows as windows_lib
-from tcblran_jax.choices import Ensemble
+from tcblran_jax.choices import Ensemble, Logger
 
 log = logging.getLogger("tcblran_jax")
-logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
 
 RESULTS = loading_lib.RESULTS
 TIMING = "timing.json"
@@ -123,7 +124,7 @@ def same_run(cfg: config_lib.Config, digest: str | None, record: dict) -> bool:
     if not isinstance(old, dict) or _hash(old, digest) != record["fingerprint"]:
         return False
     try:
-        return config_lib.recorded(config_lib.to_config(old)) == config_lib.recorded(cfg)
+        return config_lib.recorded(config_lib.from_record(old)) == config_lib.recorded(cfg)
     except (config_lib.ConfigError, ValueError, TypeError):
         return False
 
@@ -153,37 +154,72 @@ def log_scores(cfg: config_lib.Config, dataset: data_lib.Dataset, results: dict)
         log.info("  peer %-21s mean %.4g median %.4g", name, nan(peer["summary"]["mean"]), nan(peer["summary"]["median"]))
 
 
-PRODUCED = (RESULTS, TIMING, CONFIG, trainer_lib.METRICS, trainer_lib.CHECKPOINTS, ckpt_lib.UNREADABLE,
-            *loggers_lib.OUTPUTS)
+RUN_FILES = (RESULTS, TIMING, CONFIG, trainer_lib.METRICS, trainer_lib.CHECKPOINTS, ckpt_lib.UNREADABLE)
+LOGGER_OUTPUTS = {Logger.csv: loggers_lib.CSV_FILE, Logger.tensorboard: loggers_lib.TENSORBOARD_DIR,
+                  Logger.wandb: loggers_lib.WANDB_DIR}
+PRODUCED = (*RUN_FILES, *loggers_lib.OUTPUTS)  # every entry a run may write into its folder
 
 
-def train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures=None, started: float | None = None) -> dict:
+def writes(cfg: config_lib.Config, own: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The entries a run of `cfg` writes into its folder; `own`, its caller's (figures, Hydra's record)."""
+    return (*RUN_FILES, *(LOGGER_OUTPUTS[name] for name in cfg.run.loggers if name in LOGGER_OUTPUTS), *own)
+
+
+def written_by_project(record) -> bool:
+    """Whether a results `record` is one this project wrote: its fingerprint is the hash of the
+    config and data digest it records."""
+    try:
+        return record["fingerprint"] == _hash(record["config"], record["data"].get("sha256"))
+    except (KeyError, TypeError, AttributeError):
+        return False
+
+
+def folder_claim(cfg: config_lib.Config, out_dir: str, digest: str | None,
+                 own: tuple[str, ...] = ()) -> claim_lib.Claim:
+    """What a run of `cfg` (on data of `digest`) asks of `out_dir`; `own` as in `writes`."""
+    return claim_lib.Claim(out_dir, writes=writes(cfg, own), may_write=(*PRODUCED, *own),
+                            is_this_run=lambda record: same_run(cfg, digest, record),
+                            is_project_record=written_by_project, overwrite=cfg.run.overwrite)
+
+
+def train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures=None, started: float | None = None, *,
+                       own: tuple[str, ...] = (), on_claim=None) -> dict:
     """Run one configuration into `out_dir` (holding its lock) and return (and write) its results.
 
     `figures(results, out_dir)`, if given, draws the run's figures before `results.json` is
     written; `started`, the `time.perf_counter()` at which the process began (imports, Hydra),
-    makes `timing.json` count that start-up too.
+    makes `timing.json` count that start-up too. `own` names what the caller writes into the folder
+    (its figures, Hydra's record and job log); `on_claim(out_dir)` runs once the folder is this
+    run's, before the run's first write (experiments.run writes Hydra's record there). A refused
+    run changes nothing in the folder.
     """
     cfg = config_lib.validate(config_lib.to_config(cfg))
     folder_lib.prepare(out_dir)
+    digest = data_digest(cfg)
+    claim = folder_claim(cfg, out_dir, digest, own)
+    claim.check()  # and again under the lock: a folder refused outright does not even get a lock file
     with folder_lib.owned(out_dir):
-        return _train_and_evaluate(cfg, out_dir, figures, started)
+        return _train_and_evaluate(cfg, out_dir, digest, claim, figures, started, on_claim)
 
 
-def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures, started: float | None) -> dict:
+def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None, claim: claim_lib.Claim, figures,
+                        started: float | None, on_claim) -> dict:
     clock = trainer_lib.PhaseClock()
     if started is not None:
         clock.seconds["startup"] = time.perf_counter() - started
-    digest = data_digest(cfg)
     fp = fingerprint(cfg, digest)
     is_this_run = lambda record: same_run(cfg, digest, record)  # noqa: E731
-    folder_lib.claim(out_dir, is_this_run, results=RESULTS, produced=PRODUCED, overwrite=cfg.run.overwrite)
+    takeover = claim.check()
     with clock.phase("data"):
         dataset = build_dataset(cfg)
     if dataset.eval_y is not None:  # an undefined metric is refused before any training
         eval_lib.check_targets(dataset.eval_y, dataset.state_basis)
     step_cfg = step_config(cfg, dataset)
-    trainer_lib.check_resumable(cfg, out_dir, is_this_run)
+    if not cfg.run.overwrite:  # overwrite removes the checkpoints below
+        trainer_lib.check_resumable(cfg, out_dir, is_this_run)
+    takeover.apply()  # every refusal is behind: the folder is this run's
+    if on_claim is not None:
+        on_claim(out_dir)
     ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
     ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, trainer_lib.CHECKPOINTS))
     try:  # the last checkpoint is written while the run is evaluated, and on disk before its results
@@ -192,13 +228,27 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures, started: 
     finally:
         with clock.phase("checkpoint"):
             ckpts.close()
-    if figures is not None and "evaluation" in results:
+    failed = all_diverged(results, out_dir)
+    if figures is not None and "evaluation" in results and failed is None:
         with clock.phase("figures"):
             figures(results, out_dir)
     ckpt_lib.write_json_atomic(os.path.join(out_dir, TIMING), clock.timing() | train_info
                                | {"backend": jax.default_backend()})
     ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)  # last: the run is complete
+    if failed is not None:
+        raise failed
     return results
+
+
+def all_diverged(results: dict, out_dir: str) -> failures.RunFailed | None:
+    """Where every seed diverged the run has no model to score: a `RunFailed` naming the seeds and
+    what to try (raised once its files are written, for inspection); else None."""
+    diverged = results["diverged"]
+    if not diverged or len(diverged) < results["config"]["train"]["seeds"]:
+        return None
+    where = ", ".join(f"seed {d['seed']} at epoch {d['epoch']}" for d in diverged)
+    return failures.RunFailed(f"every seed diverged in training ({where}): the run has no model to score; "
+                              f"lower train.lr or train.grad_clip (its files are kept in {out_dir})")
 
 
 def scored(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train_lib.TrainState, fp: str,
@@ -219,9 +269,14 @@ def scored(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train
 
 
 def recorded_config(results: dict, allowed_targets=()) -> config_lib.Config:
-    """The config a run folder records, read as untrusted input: a `system._target_` it names is
-    refused (it would import and run that code) unless listed in `allowed_targets`."""
-    cfg = config_lib.to_config(results["config"])
+    """The config a run folder records, read as untrusted input (`config.from_record`): a
+    `system._target_` it names is refused (it would import and run that code) unless listed in
+    `allowed_targets`, and its `system.params` must be plain values."""
+    cfg = config_lib.from_record(results["config"])
+    try:
+        systems_lib.check_plain(cfg.system.params)
+    except ValueError as err:
+        raise config_lib.ConfigError(f"the run's recorded {err}") from None
     target = cfg.system._target_
     if target is not None and target not in allowed_targets:
         raise config_lib.ConfigError(f"the run names system._target_={target!r}, code this command will not import; "

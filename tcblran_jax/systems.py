@@ -75,25 +75,53 @@ SYSTEMS: dict[str, Callable[..., ControlAffineSystem]] = {
 
 
 def _instantiate(target: str, params: dict):
-    """`hydra.utils.instantiate({"_target_": target, **params})`: import `target`, call it with
-    `params` (nested `_target_`s instantiated too); its failure is one `ValueError` line."""
+    """`hydra.utils.instantiate({"_target_": target, **params})` with `_recursive_=False`: import
+    `target` and call it with the plain `params` (nothing nested in them is built); its failure is
+    one `ValueError` line that keeps the cause."""
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
 
     try:
-        return instantiate({"_target_": target, **params})
+        return instantiate({"_target_": target, **params}, _recursive_=False, _convert_="all")
     except InstantiationException as err:
         cause = err.__cause__ or err
         what = "cannot be imported" if isinstance(cause, (ImportError, AttributeError)) or "Error locating target" in str(err) else "failed"
         raise ValueError(f"system._target_={target!r} {what} with system.params={params}: "
-                         f"{type(cause).__name__}: {str(cause).splitlines()[0] if str(cause) else ''}") from None
+                         f"{type(cause).__name__}: {_one_line(cause)}") from None
     except Exception as err:  # the user's code: its failure, in one line
-        raise ValueError(f"system._target_={target!r} failed with system.params={params}: {type(err).__name__}: {err}") from None
+        raise ValueError(f"system._target_={target!r} failed with system.params={params}: {type(err).__name__}: "
+                         f"{_one_line(err)}") from None
+
+
+def _one_line(err: BaseException) -> str:
+    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
+
+
+HYDRA_KEYS = ("_target_", "_args_", "_partial_", "_recursive_", "_convert_")  # what instantiate reads as instructions
+
+
+def check_plain(params, where: str = "system.params") -> None:
+    """Refuse parameters that are not plain data: a key Hydra's `instantiate` reads as an instruction
+    (a nested `_target_` would import and call what it names), at any depth, or a value that is not
+    a number, string, bool, None, list or mapping. A recorded config is data, never code."""
+    if isinstance(params, Mapping):
+        for key, value in params.items():
+            if key in HYDRA_KEYS:
+                raise ValueError(f"{where}.{key}: parameters are plain values; {key} is an instruction to Hydra "
+                                 "(it would import or call code) and is not allowed here")
+            check_plain(value, f"{where}.{key}")
+    elif isinstance(params, (list, tuple)):
+        for i, value in enumerate(params):
+            check_plain(value, f"{where}.{i}")
+    elif not (params is None or isinstance(params, (bool, int, float, str))):
+        raise ValueError(f"{where}: {type(params).__name__} is not a plain value")
 
 
 def make_system(name: str, params: Mapping[str, Any] | None = None, target: str | None = None) -> ControlAffineSystem:
-    """A built-in system by name, or a user's from `target` ("module.attr" returning a system)."""
+    """A built-in system by name, or a user's from `target` ("module.attr" returning a system);
+    `params` must be plain data (`check_plain`)."""
     params = dict(params or {})
+    check_plain(params)
     if target:
         system = _instantiate(target, params)
         if not isinstance(system, ControlAffineSystem):

@@ -20,6 +20,7 @@ import numpy as np
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import devices as devices_lib
+from tcblran_jax import failures
 from tcblran_jax import loggers as loggers_lib
 from tcblran_jax import train as train_lib
 from tcblran_jax import windows as windows_lib
@@ -154,18 +155,25 @@ def resume(plan: Plan, ckpts: ckpt_lib.Checkpoints, state, out_dir: str, is_this
 
 
 def read_metrics(path: str, before_epoch: int) -> list[dict]:
-    """The rows of an existing metrics file for epochs before `before_epoch` (a torn last line is dropped)."""
+    """The rows of an existing metrics file for epochs before `before_epoch`. A torn last line (a
+    killed write) is dropped; any other line that is not a metrics row is dropped with a warning
+    naming it (the file is rewritten from the rows kept)."""
     if not os.path.exists(path):
         return []
     rows = []
     with open(path) as f:
-        for line in f:
-            try:
-                row = json.loads(line)
-                if row["epoch"] < before_epoch:
-                    rows.append(row)
-            except (json.JSONDecodeError, KeyError):
-                continue
+        lines = f.read().splitlines()
+    for number, line in enumerate(lines, 1):
+        try:
+            row = json.loads(line)
+            epoch = row["epoch"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            row, epoch = None, None
+        if isinstance(row, dict) and isinstance(epoch, int) and not isinstance(epoch, bool):
+            if epoch < before_epoch:
+                rows.append(row)
+        elif number < len(lines):
+            log.warning("%s: line %d is not a metrics row (%.60s); it is dropped", path, number, line)
     return rows
 
 
@@ -183,15 +191,15 @@ def metric_rows(host: dict, first_epoch: int, step_cfg: train_lib.StepConfig) ->
 def log_chunk(epoch: int, plan: Plan, host: dict, state, chunk_epochs: int, seconds: float) -> None:
     """The progress line (from the chunk's host metrics): epochs done, the loss over seeds, steps/s
     and the time left at that pace."""
-    loss = host["loss"][:, -1]
-    median = lambda k: float(np.nanmedian(host[k][:, -1]))
+    finite = lambda k: host[k][:, -1][np.isfinite(host[k][:, -1])]  # noqa: E731  (every seed may have diverged)
+    over_seeds = lambda k, how: float(how(finite(k))) if finite(k).size else math.nan  # noqa: E731
     steps_per_s = chunk_epochs * plan.step_cfg.num_blocks / max(seconds, 1e-9)
     eta_s = (plan.epochs - epoch) * plan.step_cfg.num_blocks / steps_per_s
     log.info(
         "epoch %4d/%d  loss median %.4g [%.4g, %.4g]  id %.3g fwd %.3g tc %.3g  %.0f steps/s  ETA %.0f s  diverged %d",
-        epoch, plan.epochs, np.nanmedian(loss), np.nanmin(loss), np.nanmax(loss),
-        median("loss/id"), median("loss/fwd"), median("loss/tc"), steps_per_s, eta_s,
-        int(np.asarray(state.diverged).sum()),
+        epoch, plan.epochs, over_seeds("loss", np.median), over_seeds("loss", np.min), over_seeds("loss", np.max),
+        over_seeds("loss/id", np.median), over_seeds("loss/fwd", np.median), over_seeds("loss/tc", np.median),
+        steps_per_s, eta_s, int(np.asarray(state.diverged).sum()),
     )
 
 
@@ -203,38 +211,56 @@ def checkpoint_due(epoch: int, total: int, run: config_lib.RunConfig, since_last
 
 
 def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock):
-    """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`: `(final state, checkpoints written)`."""
+    """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`: `(final state, checkpoints written)`.
+
+    A SIGINT or SIGTERM lets the chunk in flight finish; its state is checkpointed (and on disk)
+    before `Stopped` is raised, so `run.resume=true` continues exactly there.
+    """
     rows = read_metrics(metrics_path, start)
     lines = [json.dumps(row) for row in rows]  # each row serialized once: the file is rewritten per chunk
     writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), rows)
     compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
     key, hyper = train_lib.compile_key(plan.step_cfg), train_lib.hyperparameters(plan.step_cfg)
-    epoch, saves, last_save = start, 0, time.perf_counter()
-    while epoch < plan.epochs:
-        n = min(cfg.run.log_every, plan.epochs - epoch)
-        if n not in compiled:
-            with clock.phase("compile"):
-                compiled[n] = train_lib.run_chunk.lower(state, windows, jnp.int32(epoch), hyper, cfg=key, num_epochs=n,
-                                                        mesh=plan.mesh, batching=plan.batching).compile()
-        with clock.phase("train"):
-            state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper))
-        chunk_s = clock.last
-        with clock.phase("metrics"):
-            host = {k: np.asarray(v) for k, v in metrics.items()}  # one transfer; no device op after it
-            new = metric_rows(host, epoch, plan.step_cfg)
-            lines += [json.dumps(row) for row in new]
-            ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
-            for writer in writers:
-                writer.write(new)
-        epoch += n
-        if checkpoint_due(epoch, plan.epochs, cfg.run, time.perf_counter() - last_save):
-            with clock.phase("checkpoint"):
-                meta = {"epoch": epoch, "fingerprint": plan.fingerprint, "config": plan.recorded_config}
-                ckpts.save(epoch, state._asdict(), meta | clock.trained(), params=train_lib.model_params(state))
-            saves, last_save = saves + 1, time.perf_counter()
-        log_chunk(epoch, plan, host, state, n, chunk_s)
-    for writer in writers:
-        writer.close()
+    epoch, saves, last_save, saved_at = start, 0, time.perf_counter(), start
+
+    def save():
+        with clock.phase("checkpoint"):
+            meta = {"epoch": epoch, "fingerprint": plan.fingerprint, "config": plan.recorded_config}
+            ckpts.save(epoch, state._asdict(), meta | clock.trained(), params=train_lib.model_params(state))
+
+    try:
+        with failures.deferred_stops() as stops:
+            while epoch < plan.epochs:
+                n = min(cfg.run.log_every, plan.epochs - epoch)
+                if n not in compiled:
+                    with clock.phase("compile"):
+                        compiled[n] = train_lib.run_chunk.lower(state, windows, jnp.int32(epoch), hyper, cfg=key,
+                                                                num_epochs=n, mesh=plan.mesh,
+                                                                batching=plan.batching).compile()
+                with clock.phase("train"):
+                    state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper))
+                chunk_s = clock.last
+                with clock.phase("metrics"):
+                    host = {k: np.asarray(v) for k, v in metrics.items()}  # one transfer; no device op after it
+                    new = metric_rows(host, epoch, plan.step_cfg)
+                    lines += [json.dumps(row) for row in new]
+                    ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
+                    for writer in writers:
+                        writer.write(new)
+                epoch += n
+                if checkpoint_due(epoch, plan.epochs, cfg.run, time.perf_counter() - last_save):
+                    save()
+                    saves, last_save, saved_at = saves + 1, time.perf_counter(), epoch
+                log_chunk(epoch, plan, host, state, n, chunk_s)
+                if stops.signum is not None:
+                    if saved_at != epoch:
+                        save()
+                    ckpts.wait()
+                    raise failures.Stopped(stops.signum, f"at epoch {epoch} of {plan.epochs} (checkpoint written); "
+                                                         "resume with run.resume=true")
+    finally:
+        for writer in writers:
+            writer.close()
     return state, saves
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import os
 import time
 
@@ -88,14 +89,31 @@ def controllers(dataset, system, model, cfg, seeds: int | None, anchors: bool = 
     classical peers unless `anchors`."""
     Q = dataset.state_basis
     out = anchor_controllers(dataset, system) if anchors else {}
+    members = np.asarray(seed_members(model, seeds))
     per_seed = control_lib.learned_predictor(model, Q)
-    if seeds is not None:
-        per_seed = dataclasses.replace(per_seed, params=jax.tree.map(lambda a: a[:seeds], per_seed.params),
-                                       members=min(seeds, per_seed.members))
-    out[cfg.model.name] = per_seed
+    out[cfg.model.name] = dataclasses.replace(per_seed, params=jax.tree.map(lambda a: a[members], per_seed.params),
+                                              members=len(members))
     if cfg.model.ensemble != "none":
         out[f"{cfg.model.name}_{cfg.model.ensemble}"] = control_lib.learned_predictor(model, Q, str(cfg.model.ensemble))
     return out
+
+
+def seed_members(model: LearnedModel, seeds: int | None) -> list[int]:
+    """The seeds controlled one by one: the first `seeds` (None: all) that did not diverge in
+    training (all of them if every one did, as the ensembles do)."""
+    first = range(model.num_seeds if seeds is None else min(seeds, model.num_seeds))
+    kept = [s for s in first if s in model.kept]
+    return kept or list(first)
+
+
+def divergence_note(model: LearnedModel) -> str | None:
+    """What the study says of seeds that diverged in training (None where none did)."""
+    gone = model.diverged_seeds
+    if not gone:
+        return None
+    if len(gone) == model.num_seeds:
+        return "every seed diverged in training: the learned controllers use them all"
+    return f"seeds {gone} diverged in training and are left out of the learned controllers"
 
 
 def anchor_controllers(dataset, system) -> dict:
@@ -121,7 +139,10 @@ def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
     trajectories = {"none": free}
     for name, predictor in prob.controllers.items():
         trajectories[name], methods[name] = run_controller(setting, prob, predictor, free_error)
-    return {"run": prob.info, "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
+    note = divergence_note(prob.model)
+    if note:
+        logging.getLogger("tcblran_jax").warning("%s: %s", run_dir, note)
+    return {"run": prob.info | {"diverged": note}, "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
             "snr_db": setting.snr_db, "split": str(setting.split), "anchors": setting.anchors, "num_ics": int(prob.x0.shape[0]), "steps": steps,
             "methods": methods, "wall_s": time.perf_counter() - t0,
             "backend": jax.default_backend()}, trajectories, prob.reference

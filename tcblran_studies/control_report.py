@@ -42,6 +42,8 @@ def table(results: dict) -> str:
              f"{results['num_ics']} initial states x {results['steps']} steps")
     note = "" if results.get("anchors", True) else ("\nThe oracle and the classical peers ran in the grid's study of "
                                                       "the first run trained on the same data.\n")
+    if run.get("diverged"):
+        note += f"\nThe run's {run['diverged']}.\n"
     return f"### {title}\n\n" + markdown_table(HEADER, method_rows(results)) + "\n" + note
 
 

@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import claim as claim_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import folder as folder_lib
@@ -96,6 +97,70 @@ def test_01_an_allowed_target_is_used(finished):
     doctored["config"]["system"]["_target_"] = "tcblran_jax.systems.pendulum"
     dataset = run_lib.rebuild_dataset(doctored, "test", allowed_targets=("tcblran_jax.systems.pendulum",))
     np.testing.assert_array_equal(dataset.y_train, run_lib.build_dataset(tiny()).y_train)
+
+
+# issue 28, class 1: recorded parameters are data; nothing nested in them is built, nothing resolved
+def test_28_01_nested_targets_in_recorded_parameters_are_never_built(finished, tmp_path):
+    from tcblran_jax.control import MPC, Task
+    from tcblran_studies import ablation
+    from tcblran_studies import control as control_study
+
+    victim, marker = tmp_path / "victim.txt", tmp_path / "imported"
+    victim.write_text("keep me")
+    (tmp_path / "evil_nested.py").write_text(f"open({str(marker)!r}, 'w').close()\ndef make(**kw):\n    return 1.0\n")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        run = _copy_run(finished[0], tmp_path / "run")
+        results = json.loads((run / "results.json").read_text())
+        results["config"]["system"]["_target_"] = "tcblran_jax.systems.pendulum"
+        allowed = ("tcblran_jax.systems.pendulum",)
+        for nested in ({"_target_": "builtins.open", "_args_": [str(victim), "w"]}, {"_target_": "evil_nested.make"}):
+            results["config"]["system"]["params"] = {"l": nested}
+            (run / "results.json").write_text(json.dumps(results))
+            with pytest.raises(ConfigError, match=r"system\.params\.l\._target_: parameters are plain values"):
+                control_study.problem(str(run), control_study.Setting(Task.track, MPC()), allowed)
+            with pytest.raises(ConfigError, match=r"system\.params\.l\._target_"):
+                ablation.ablate_run(str(run), allowed_targets=allowed)
+        fresh = tiny(system={"_target_": "tcblran_jax.systems.pendulum", "params": {"l": {"_target_": "evil_nested.make"}}})
+        with pytest.raises(ConfigError, match=r"system\.params\.l\._target_"):
+            run_lib.build_dataset(fresh)  # a user's own config: plain values too
+        assert victim.read_text() == "keep me" and not marker.exists()
+    finally:
+        sys.path.remove(str(tmp_path))
+
+
+def test_28_01_a_recorded_config_is_read_without_resolving_interpolations(finished, tmp_path, monkeypatch):
+    from omegaconf import OmegaConf
+
+    marker = tmp_path / "resolved"
+    OmegaConf.register_new_resolver("tcblran_test_marker", lambda: marker.write_text("x") and "tcblran", replace=True)
+    monkeypatch.setenv("TCBLRAN_TEST_SECRET", "secret")
+    run = _copy_run(finished[0], tmp_path / "run")
+    results = json.loads((run / "results.json").read_text())
+    for value in ("${tcblran_test_marker:}", "${oc.env:TCBLRAN_TEST_SECRET}"):
+        results["config"]["model"]["name"] = value
+        (run / "results.json").write_text(json.dumps(results))
+        for read in (lambda: loading_lib.load_run(str(run)), lambda: run_lib.recorded_config(results)):
+            with pytest.raises(ConfigError, match=r"interpolation at model\.name"):
+                read()
+    assert not marker.exists()
+    with pytest.raises(ConfigError, match="invalid configuration: .*no_such_key"):  # the API: one line, not OmegaConf's
+        config_lib.to_config({"train": {"lr": "${no_such_key}"}})
+
+
+# issue 28, class 7: the learned controllers leave out the seeds that diverged in training, and say so
+def test_28_07_control_leaves_out_diverged_seeds_and_says_which(finished, tmp_path):
+    from tcblran_jax.control import MPC, Task
+    from tcblran_studies import control as control_study
+
+    run = _copy_run(finished[0], tmp_path / "run")
+    results = json.loads((run / "results.json").read_text())
+    results["diverged"] = [{"seed": 1, "epoch": 3}]
+    (run / "results.json").write_text(json.dumps(results))
+    prob = control_study.problem(str(run), control_study.Setting(Task.track, MPC(), anchors=False))
+    assert prob.controllers["tcblran"].members == 1
+    np.testing.assert_array_equal(prob.controllers["tcblran"].params["net"]["A"], prob.model.params["A"][:1])
+    assert control_study.divergence_note(prob.model) == "seeds [1] diverged in training and are left out of the learned controllers"
 
 
 # 2. a run owns its folder while it runs; the lock dies with its process
@@ -383,3 +448,170 @@ def test_a_run_made_before_a_config_field_existed_is_the_same_run(finished, tmp_
     resumed = run_lib.train_and_evaluate(tiny(run={"resume": True}), str(out))
     assert resumed["evaluation"]["summary"] == record["evaluation"]["summary"]
     assert json.loads((out / "results.json").read_text())["fingerprint"] == record["fingerprint"]
+
+
+# issue 28: a run folder is owned
+def _snapshot(folder) -> dict:
+    """Every entry under `folder`: a file's bytes, a link's target, a folder's mark."""
+    entries = {}
+    for root, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            path = os.path.join(root, name)
+            if os.path.islink(path):
+                entries[os.path.relpath(path, folder)] = ("link", os.readlink(path))
+            elif os.path.isdir(path):
+                entries[os.path.relpath(path, folder)] = ("folder",)
+            else:
+                with open(path, "rb") as f:
+                    entries[os.path.relpath(path, folder)] = f.read()
+    return entries
+
+
+def _predict(run_dir, inputs, output, **options) -> dict:
+    return inference.run({"run_dir": str(run_dir), "input": str(inputs), "output": str(output)} | options)
+
+
+def test_28_2_predict_and_export_write_nothing_into_a_run_folder(finished, tmp_path):
+    from omegaconf import OmegaConf
+
+    from experiments import export as export_command
+
+    run, other = _copy_run(finished[0], tmp_path / "run"), _copy_run(finished[0], tmp_path / "other")
+    inputs = tmp_path / "in.npz"
+    np.savez(inputs, y0=np.zeros((1, 64)), u=np.zeros((1, 3, 1)))
+    digest = sorted((run / "checkpoints").glob(f"*/{ckpt_lib.DIGEST}"))[0]
+    before = _snapshot(tmp_path)
+    for output in (run / "metrics.jsonl", other / "results.json", digest, run / "new" / "deep" / "out.npz"):
+        with pytest.raises(ConfigError, match="lies in the run folder .* name a file outside it"):
+            _predict(run, inputs, output, overwrite=True)
+    export = lambda **options: export_command.write(OmegaConf.merge(  # noqa: E731
+        OmegaConf.structured(export_command.ExportConfig), {"run_dir": str(run)}, options))
+    for output in (run / "config.yaml", other / "model.npz", run / "checkpoints" / "model.npz"):
+        with pytest.raises(ConfigError, match="lies in the run folder"):
+            export(output=str(output), overwrite=True)
+    assert _snapshot(tmp_path) == before
+    assert export() == str(run / "model.npz")  # the exporter's documented default
+    with pytest.raises(ConfigError, match=r"model.npz' exists; pass overwrite=true to replace it"):
+        export(output=str(run / "model.npz"))
+    export(overwrite=True)
+    study = run / "control_track" / "control.json"  # experiments.control's documented default
+    folder_lib.check_output(str(study), (), default=str(study))
+    with pytest.raises(ConfigError, match="lies in the run folder"):
+        folder_lib.check_output(str(other / "control_track" / "control.json"), (), default=str(study))
+    mine = tmp_path / "mine.npz"
+    mine.write_bytes(b"the user's")
+    with pytest.raises(ConfigError, match="exists; pass overwrite=true"):
+        _predict(run, inputs, mine)
+    assert mine.read_bytes() == b"the user's"
+    assert _predict(run, inputs, mine, overwrite=True)["y"].shape == (2, 1, 4, 64)
+
+
+def test_28_3_overwrite_and_a_fresh_run_touch_nothing_a_run_did_not_write(tmp_path):
+    mine = tmp_path / "mine"
+    for name in ("wandb", "checkpoints", "tensorboard"):
+        (mine / name).mkdir(parents=True)
+        (mine / name / "notes.txt").write_text(name)
+    (mine / "metrics.csv").write_text("epoch,loss\n")
+    before = _snapshot(mine)
+    with pytest.raises(ConfigError, match=r"holds checkpoints/, metrics.csv, tensorboard/ and wandb/, which no run of "
+                                          "this project wrote"):
+        run_lib.train_and_evaluate(tiny(run={"overwrite": True}), str(mine))
+    assert _snapshot(mine) == before
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "config.yaml").write_text("mine: true\n")
+    with pytest.raises(ConfigError, match="holds config.yaml, which no run of this project wrote"):
+        run_lib.train_and_evaluate(tiny(), str(user))
+    assert _snapshot(user) == {"config.yaml": b"mine: true\n"}
+
+
+def test_28_3_a_folder_is_the_projects_by_its_manifest_or_its_digests(finished, tmp_path):
+    out = _copy_run(finished[0], tmp_path / "run")
+    overwrite = lambda: run_lib.folder_claim(tiny(run={"overwrite": True}), str(out), None).check()  # noqa: E731
+    runs_own = {"results.json", "timing.json", "config.yaml", "metrics.jsonl", "checkpoints"}
+    assert set(overwrite().remove) == runs_own
+    (out / "notes.txt").write_text("the user's")
+    with pytest.raises(ConfigError, match=r"run.overwrite=true: .* holds notes.txt, which no run of this project wrote"):
+        overwrite()
+    (out / "notes.txt").unlink()
+    (out / folder_lib.MANIFEST).unlink()  # a folder from before the manifest: its results verify
+    assert set(overwrite().remove) == runs_own
+    claimed = []  # what the manifest lists when the caller may write its own entries (Hydra's record)
+    resumed = run_lib.train_and_evaluate(tiny(run={"resume": True}), str(out), own=(".hydra",),
+                                         on_claim=lambda folder: claimed.append(claim_lib.read_manifest(folder)))
+    assert resumed["evaluation"]["summary"] == finished[1]["evaluation"]["summary"]  # re-evaluated
+    assert len(claimed) == 1 and runs_own | {".hydra"} <= set(claimed[0])
+    (out / folder_lib.MANIFEST).unlink()
+    (out / "results.json").unlink()  # ... or its checkpoints do, by their digests
+    assert set(overwrite().remove) == runs_own - {"results.json"}
+    for digest in (out / "checkpoints").glob(f"*/{ckpt_lib.DIGEST}"):
+        digest.unlink()
+    with pytest.raises(ConfigError, match="which no run of this project wrote"):
+        overwrite()
+
+
+def test_28_4_overwrite_refuses_a_symlink_before_removing_anything(finished, tmp_path):
+    out = _copy_run(finished[0], tmp_path / "run")
+    (out / "checkpoints").rename(tmp_path / "elsewhere")
+    (out / "checkpoints").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    before = _snapshot(tmp_path)
+    with pytest.raises(ConfigError, match="holds checkpoints \\(a symbolic link\\)"):
+        run_lib.train_and_evaluate(tiny(run={"overwrite": True}), str(out))
+    assert _snapshot(tmp_path) == before
+
+
+_REFUSED = textwrap.dedent("""
+    import hashlib, json, os, sys
+    import hydra
+    from experiments import CONF_DIR, run as command
+    from tcblran_jax import folder
+
+    def files(root):
+        return {os.path.relpath(os.path.join(d, n), root): hashlib.sha256(open(os.path.join(d, n), "rb").read()).hexdigest()
+                for d, _, names in os.walk(root) for n in names}
+
+    def changes(before, root):
+        after = files(root)
+        return sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+
+    def run(main, *overrides):
+        sys.argv = ["experiments.run", *overrides]
+        try:
+            main()
+        except SystemExit as err:
+            return err.code
+        return 0
+
+    out, mirror, small = sys.argv[1], sys.argv[2], sys.argv[3:]
+    report, before = {"codes": [], "changed": []}, files(out)
+    report["codes"].append(run(command.main, *small, f"hydra.run.dir={out}"))  # another config than the run there
+    report["changed"].append(changes(before, out))
+    with folder.owned(out):  # a holder: the next process, an overwrite, loses the lock
+        before = files(out)
+        report["codes"].append(run(command.main, *small, "run.overwrite=true", f"hydra.run.dir={out}"))
+        report["changed"].append(changes(before, out))
+    record = lambda cfg: report.update(record=command.hydra_record(cfg))
+    run(hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")(record),
+        *small, f"hydra.run.dir={mirror}", "hydra.output_subdir=.hydra")  # Hydra writes its own record there
+    print(json.dumps(report))
+""")
+
+
+def test_28_5_a_refused_process_leaves_the_folder_and_its_hydra_record_as_they_were(finished, tmp_path):
+    from tests.helpers import REPO, SMALL
+
+    out = _copy_run(finished[0], tmp_path / "run")  # as experiments.run leaves a folder: Hydra's record, a job log
+    (out / ".hydra").mkdir()
+    for name in ("config.yaml", "hydra.yaml", "overrides.yaml"):
+        (out / ".hydra" / name).write_text(f"{name} of the run that made the folder\n")
+    (out / "run.log").write_text("the run's log\n")
+    claim_lib.Takeover(str(out), (), claim_lib.read_manifest(str(out)) + (".hydra", "run.log")).apply()
+    proc = subprocess.run([sys.executable, "-c", _REFUSED, str(out), str(tmp_path / "mirror"), *SMALL], cwd=REPO,
+                          capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHONPATH=REPO))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert (report["codes"], report["changed"]) == ([2, 2], [[], []]), report
+    assert "holds a finished run of another config" in proc.stderr and "in use by another run" in proc.stderr
+    for name, text in report["record"].items():  # what the run writes into .hydra/ once it owns the folder
+        assert (tmp_path / "mirror" / ".hydra" / name).read_text() == text, name
+    assert sorted(report["record"]) == ["config.yaml", "hydra.yaml", "overrides.yaml"]

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tcblran_jax import limits
 from tcblran_jax import systems as systems_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.control.mpc import MPC, plan
@@ -47,6 +48,7 @@ class ClosedLoop(NamedTuple):
 def closed_loop(mpc: MPC, predictor: Predictor, plant: Plant, x0, reference, *, seed: int = 0) -> ClosedLoop:
     """Run MPC from each initial state `x0 (N, d)` along `reference (N, K+1, d)` for K steps."""
     x0, reference = check_loop(predictor, plant, x0, reference)
+    check_loop_memory(mpc, predictor, x0.shape[0], reference.shape[1] - 1, plant.system.state_dim)
     keys = jax.random.split(jax.random.key(seed), x0.shape[0])
     with jax.enable_x64(True):
         out = _run(mpc, plant.system, float(plant.dt), plant.rtol, plant.atol, predictor,
@@ -141,3 +143,14 @@ def check_loop(predictor: Predictor, plant: Plant, x0, reference):
     if not (np.isfinite(plant.noise_std) and plant.noise_std >= 0):
         raise ConfigError(f"noise_std={plant.noise_std!r} must be finite and >= 0")
     return x0, reference
+
+
+def check_loop_memory(mpc: MPC, predictor: Predictor, num_ics: int, num_steps: int, state_dim: int) -> None:
+    """Refuse (a one-line `ConfigError`) a batch of loops, initial states x the predictor's members,
+    all solved at once, whose QPs cannot fit the memory budget (`limits.mpc_loop_bytes`)."""
+    members = predictor.members or 1
+    part = limits.Part(f"{num_ics} initial states x {members} members of control.horizon={mpc.horizon} QPs "
+                       f"({predictor.input_dim} inputs, {num_steps} steps)",
+                       limits.mpc_loop_bytes(num_ics * members, mpc.horizon, predictor.input_dim, state_dim, num_steps),
+                       "lower control.horizon, or run fewer initial states or members at a time")
+    limits.check_memory([part], "this closed loop", ConfigError)

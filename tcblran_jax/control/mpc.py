@@ -14,12 +14,14 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import numbers
 
 import jax
 import jax.numpy as jnp
 import optimistix as optx
 import qpax
 
+from tcblran_jax import limits
 from tcblran_jax.config import ConfigError
 
 
@@ -50,16 +52,28 @@ class MPC:
             if not ok:
                 raise ConfigError(what)
 
-        need(isinstance(self.horizon, int) and self.horizon >= 1, f"control.horizon={self.horizon!r} must be an int >= 1")
-        need(math.isfinite(self.u_max) and self.u_max > 0, f"control.u_max={self.u_max!r} must be finite and > 0")
+        for name in ("horizon", "iterations", "qp_iterations"):
+            value = getattr(self, name)
+            need(_is_int(value) and value >= 1, f"control.{name}={value!r} must be an int >= 1")
+        limits.check_cap("control.horizon", self.horizon, limits.MAX_HORIZON, "steps", ConfigError)
+        need(_is_real(self.u_max) and self.u_max > 0, f"control.u_max={self.u_max!r} must be finite and > 0")
         for name in ("tracking_weight", "effort_weight", "rate_weight"):
             value = getattr(self, name)
-            need(math.isfinite(value) and value >= 0, f"control.{name}={value!r} must be finite and >= 0")
-        need(isinstance(self.iterations, int) and self.iterations >= 1, f"control.iterations={self.iterations!r} must be an int >= 1")
-        need(math.isfinite(self.disturbance_gain) and 0 <= self.disturbance_gain <= 1,
+            need(_is_real(value) and value >= 0, f"control.{name}={value!r} must be finite and >= 0")
+        need(_is_real(self.disturbance_gain) and 0 <= self.disturbance_gain <= 1,
              f"control.disturbance_gain={self.disturbance_gain!r} must be in [0, 1]")
         need(self.solver in tuple(Solver), f"control.solver={self.solver!r}; allowed: {[s.value for s in Solver]}")
         object.__setattr__(self, "solver", Solver(self.solver))
+
+
+def _is_int(value) -> bool:
+    """An int, not a bool (which Python counts as one)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_real(value) -> bool:
+    """A finite real number, not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def residuals(mpc: MPC, predictor, y, target, scored, u_prev, u):

@@ -5,6 +5,9 @@ defaults:
   - system: pendulum
   - noise: clean
   - model: tcblran
+  - model/lift: mlp  # the model's pieces (docs/extending.md)
+  - model/readout: mlp
+  - model/operator: free
   - train: default
   - optional table: ${system}_${noise}_${model}
   - override hydra/job_logging: delayed

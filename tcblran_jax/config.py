@@ -15,7 +15,7 @@ from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
-from tcblran_jax import limits
+from tcblran_jax import limits, pieces
 from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Split
 from tcblran_jax.losses import LossWeights
 from tcblran_jax.model import Discretization, ModelSpec
@@ -63,6 +63,12 @@ class DataConfig:
     train_trajectories: int = 1  # simulated systems: more training trajectories from random initial states
 
 
+def _piece(name: str) -> dict:
+    """The paper's piece `name` as a config node: its `_target_` alone (its options at their
+    defaults), so that a node naming another piece merged over it keeps no option of this one."""
+    return {"_target_": pieces.target_of(pieces.DEFAULTS[name])}
+
+
 @dataclasses.dataclass
 class ModelConfig:
     name: str = "tcblran"
@@ -83,6 +89,11 @@ class ModelConfig:
     tc_start_epoch: int = 0
     reencode_every: Optional[int] = None  # prediction: decode and re-encode every r steps (None: never, the paper)
     ensemble: Ensemble = Ensemble.none
+    # The model's pieces (tcblran_jax.pieces; docs/extending.md), each {_target_: CLASS, option: value, ...}:
+    lift: dict[str, Any] = field(default_factory=lambda: _piece("lift"))  # what the latent contains
+    readout: dict[str, Any] = field(default_factory=lambda: _piece("readout"))  # the measurement from the latent
+    operator: dict[str, Any] = field(default_factory=lambda: _piece("operator"))  # how A~, B~_i are obtained
+    terms: dict[str, Any] = field(default_factory=dict)  # extra loss terms: NAME -> {_target_: CLASS, weight: w, ...}
 
 
 @dataclasses.dataclass

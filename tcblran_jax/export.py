@@ -69,11 +69,14 @@ def export_jax(model: LearnedModel, path: str, *, num_steps: int, batch: int | N
 def spec_record(model: LearnedModel) -> dict:
     """What the `spec` entry of an export says: the spec's fields and how to run the arrays."""
     spec = model.spec
-    layers = lambda net: [f"{net}/dense{i}" for i in range(spec.depth + 1)]
-    return dataclasses.asdict(spec) | {
-        "format": FORMAT, "version": 1, "discretization": str(spec.discretization), "activation": "tanh",
+    paths = [path_name(p) for p, _ in jax.tree_util.tree_flatten_with_path(model.params)[0]]
+    layers = lambda net: sorted({p.rsplit("/", 1)[0] for p in paths if p.startswith(net + "/")})  # noqa: E731
+    return model_lib.spec_record(spec) | {
+        "format": FORMAT, "version": 1, "activation": "tanh",
         "layers": {"encoder": layers("encoder"), "decoder": layers("decoder")},
-        "dense": "x @ kernel + bias, tanh after every layer but the last",
+        "dense": "x @ kernel + bias, tanh after every layer but the last (MLPLift, MLPReadout, DictionaryLift's net)",
+        "pieces": "lift, readout, operator: tcblran_jax.pieces (docs/extending.md); DictionaryLift: "
+                  "[1, monomials of y @ dictionary/weight + dictionary/bias, net(y)]; LinearReadout: z @ C + c",
         "step": "euler: z+ = (A + sum_i u_i B[i]) z; expm: z+ = expm(dt (A + sum_i u_i B[i])) z",
         "scaling": "encoder input 2 (y - scaler_low) / scaler_span - 1; output (y + 1) scaler_span / 2 + scaler_low",
         "seed_axis": "every weight, A and B has the seed axis first",
@@ -106,10 +109,10 @@ def _spec_of(record: dict, label: str) -> model_lib.ModelSpec:
     if record.get("format") != FORMAT:
         raise DataError(f"{label}: not a tcblran model export (spec format {record.get('format')!r})")
     try:
-        return model_lib.ModelSpec(**{f.name: record[f.name] for f in dataclasses.fields(model_lib.ModelSpec)})
+        return model_lib.spec_from_record(record)  # only this package's pieces: an export is data
     except KeyError as err:
         raise DataError(f"{label}: its spec is incomplete (no {err})") from None
-    except (TypeError, ValueError) as err:  # ModelSpec names the field
+    except (TypeError, ValueError) as err:  # ModelSpec (or a piece) names the field
         raise DataError(f"{label}: its spec is invalid ({err})") from None
 
 

@@ -117,7 +117,7 @@ class LearnedModel:
         """Latents per seed `z (S, ..., N_l)` -> raw `(S, ..., n)`."""
         z = numeric_argument("z", z)
         shape = np.shape(z)
-        _check_last("z", shape, self.spec.latent_dim, "N_l")
+        _check_last("z", shape, self.spec.latent_size, "N_l")
         if shape[0] != self.num_seeds:
             raise DataError(f"z: shape {shape}, expected the seed axis S={self.num_seeds} first")
         return _decode(self, z)

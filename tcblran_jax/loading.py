@@ -16,6 +16,7 @@ from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import limits
 from tcblran_jax import model as model_lib
+from tcblran_jax import pieces
 from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError, Scaler
 from tcblran_jax.learned import LearnedModel
@@ -167,9 +168,19 @@ def read_results(run_dir: str) -> dict:
     return results
 
 
-def run_spec(cfg: config_lib.Config, *, obs_dim: int, input_dim: int, dt: float) -> model_lib.ModelSpec:
-    """The model spec of a run: `cfg.model`'s fields with the data's dimensions and dt."""
-    return config_lib.same_named(model_lib.ModelSpec, cfg.model, obs_dim=obs_dim, input_dim=input_dim, dt=dt)
+def run_spec(cfg: config_lib.Config, *, obs_dim: int, input_dim: int, dt: float,
+             trusted: bool | tuple = True) -> model_lib.ModelSpec:
+    """The model spec of a run: `cfg.model`'s fields and pieces with the data's dimensions and dt.
+
+    `trusted` as in `pieces.build`: True for a user's own config; for a recorded one, the targets
+    besides this package's pieces that it may name.
+    """
+    try:
+        built = {name: pieces.build(getattr(cfg.model, name), kind, f"model.{name}", trusted)
+                 for name, kind in model_lib.PIECES.items()}
+    except pieces.PieceError as err:
+        raise ConfigError(str(err)) from None
+    return config_lib.same_named(model_lib.ModelSpec, cfg.model, obs_dim=obs_dim, input_dim=input_dim, dt=dt, **built)
 
 
 def restore_params(run_dir: str, spec: model_lib.ModelSpec, num_seeds: int):
@@ -192,17 +203,19 @@ def restore_params(run_dir: str, spec: model_lib.ModelSpec, num_seeds: int):
         ckpts.close()
 
 
-def from_run(run_dir: str, results: dict) -> LearnedModel:
+def from_run(run_dir: str, results: dict, allowed_targets=()) -> LearnedModel:
     """The model of the run in `run_dir` whose `results.json` is `results` (see `load_run`)."""
     cfg = config_lib.from_record(results["config"])  # builds no system: imports nothing it names
     where = os.path.join(run_dir, RESULTS)
     try:
         data, seeds = results["data"], cfg.train.seeds
-        spec = run_spec(cfg, obs_dim=data["obs_dim"], input_dim=data["input_dim"], dt=data["dt"])
+        spec = recorded_spec(results, cfg, tuple(allowed_targets))
         scaler = Scaler(data["scaler"]["low"], data["scaler"]["span"])
         diverged = results["diverged"]
     except KeyError as err:
         raise ConfigError(f"{where} is not a readable results file (no {err})") from None
+    except pieces.PieceError as err:
+        raise ConfigError(f"{where}: {err}") from None
     except (TypeError, ValueError) as err:  # ModelSpec names a field of the wrong type or range
         raise ConfigError(f"{where} is not a readable results file ({err})") from None
     check_spec(spec, seeds, where)  # before the checkpoint's shapes are traced
@@ -210,6 +223,15 @@ def from_run(run_dir: str, results: dict) -> LearnedModel:
     params = restore_params(run_dir, spec, seeds)
     return from_parts(spec, params, scaler, [s in gone for s in range(seeds)], system=data.get("system", ""),
                       config=results["config"], label=where)
+
+
+def recorded_spec(results: dict, cfg: config_lib.Config, allowed_targets: tuple) -> model_lib.ModelSpec:
+    """A run's spec: its `model` record (the pieces as fitted on its data), or for a run from before
+    the record, its config's on its data's dimensions; pieces beyond this package's only if allowed."""
+    if "model" in results:
+        return model_lib.spec_from_record(results["model"], trusted=allowed_targets)
+    data = results["data"]
+    return run_spec(cfg, obs_dim=data["obs_dim"], input_dim=data["input_dim"], dt=data["dt"], trusted=allowed_targets)
 
 
 def _diverged_seeds(entries, seeds: int, where: str) -> set[int]:
@@ -226,6 +248,7 @@ def _diverged_seeds(entries, seeds: int, where: str) -> set[int]:
     return gone
 
 
-def load_run(run_dir: str) -> LearnedModel:
-    """A finished run's model: `results.json` and the latest checkpoint's parameters (no optimiser state)."""
-    return from_run(run_dir, read_results(run_dir))
+def load_run(run_dir: str, allowed_targets=()) -> LearnedModel:
+    """A finished run's model: `results.json` and the latest checkpoint's parameters (no optimiser
+    state). A piece the run names beyond this package's is built only if `allowed_targets` lists it."""
+    return from_run(run_dir, read_results(run_dir), allowed_targets)

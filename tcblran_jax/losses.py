@@ -24,6 +24,7 @@ class LossWeights:
     stab_radius: float = 1.0
     u_bound: float = 0.15  # the penalty checks u in {-u_bound, 0, u_bound}^m's corners and centre
     gamma_ed: float = 0.0  # encode-decode consistency on rollout latents (0: off, the paper's loss)
+    terms: tuple = ()  # extra terms `((name, pieces.Term), ...)`, each added with its own weight
 
     @property
     def horizon(self) -> int:
@@ -100,13 +101,16 @@ def spectral_norm(mat, iterations: int = 50):
 
 
 def total_loss(spec: model_lib.ModelSpec, params, batch: Windows, weights: LossWeights, tc_on=True):
-    """`gamma_id L_id + gamma_fwd L_fwd + gamma_tc L_tc` on a batch of windows.
+    """`gamma_id L_id + gamma_fwd L_fwd + gamma_tc L_tc` on a batch of windows (plus the optional
+    penalties and `weights.terms`).
 
     `batch.y (M, K+1, n)`, `batch.u (M, K, m)`, `batch.mask (M, K+1)` with K the horizon.
-    Returns `(loss, {"loss/id", "loss/fwd", "loss/tc"})`; `tc_on` gates the consistency term.
+    Returns `(loss, {"loss/id", "loss/fwd", "loss/tc", ...})`; `tc_on` gates the consistency term.
     """
     y, u, mask = batch
     z0 = model_lib.encode(spec, params, y[:, 0])
+    # the operators this batch's rollout uses: the parameters' own, or (a least-squares operator) a fit
+    params = spec.operator.for_batch(spec, params, lambda ys: model_lib.encode(spec, params, ys), batch)
     z = model_lib.latent_rollout(spec, params, z0, u[:, : weights.horizon])
     y_hat = model_lib.decode(spec, params, z[:, : weights.k_m + 1])
     l_id = identity_loss(y_hat, y)
@@ -124,4 +128,7 @@ def total_loss(spec: model_lib.ModelSpec, params, batch: Windows, weights: LossW
         # 1/2 mean ||encode(decode(z_k)) - z_k||^2
         terms["loss/ed"] = forward_loss(z_re, z[:, : weights.k_m + 1], mask, weights.k_m)
         loss = loss + weights.gamma_ed * terms["loss/ed"]
+    for name, term in weights.terms:
+        terms[f"loss/{name}"] = term(spec, params, batch, z, y_hat)
+        loss = loss + term.weight * terms[f"loss/{name}"]
     return loss, terms

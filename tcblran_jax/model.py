@@ -1,7 +1,10 @@
-"""BLRAN / tcBLRAN: MLP encoder and decoder around a bilinear latent recurrence, as pure functions.
+"""The bilinear Koopman model: a lift, a bilinear latent recurrence and a readout, as pure functions.
 
-Parameters are a plain pytree `{"encoder", "decoder", "A", "B"}`; Flax Linen defines the layers
-and is only ever called through `apply`, so the training core jits and vmaps plain arrays.
+The pieces are the spec's (`tcblran_jax.pieces`): what the latent contains (`spec.lift`), how it is
+read out (`spec.readout`) and how its operators are obtained (`spec.operator`); BLRAN / tcBLRAN's
+are the defaults, the paper's MLP encoder and decoder around free `A~, B~_i`. Parameters are a plain
+pytree `{"encoder": the lift's, "decoder": the readout's, "A", "B"}`, so the training core jits and
+vmaps plain arrays.
 """
 
 from __future__ import annotations
@@ -13,38 +16,12 @@ import math
 import numbers
 from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from tcblran_jax import pieces
+
 Params = dict[str, Any]
-
-
-def _torch_uniform(fan_in: int):
-    """PyTorch's default `nn.Linear` init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), for kernel and bias."""
-    bound = 1.0 / math.sqrt(fan_in)
-    return lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound)
-
-
-class MLP(nn.Module):
-    """`in -> hidden (tanh) x depth -> out (linear)`."""
-
-    in_dim: int
-    hidden: int
-    depth: int
-    out_dim: int
-
-    @nn.compact
-    def __call__(self, x):
-        widths = [self.hidden] * self.depth + [self.out_dim]
-        fan_in = self.in_dim
-        for i, width in enumerate(widths):
-            init = _torch_uniform(fan_in)
-            x = nn.Dense(width, kernel_init=init, bias_init=init, name=f"dense{i}")(x)
-            if i < self.depth:
-                x = jnp.tanh(x)
-            fan_in = width
-        return x
 
 
 class Discretization(enum.StrEnum):
@@ -55,11 +32,16 @@ class Discretization(enum.StrEnum):
 
 
 _LEAST = {"obs_dim": 1, "input_dim": 1, "latent_dim": 1, "hidden": 1, "depth": 0}  # ModelSpec's sizes, their least
+PIECES = {"lift": pieces.Lift, "readout": pieces.Readout, "operator": pieces.Operator}  # ModelSpec's pieces, their kinds
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelSpec:
-    """The static shape of a model: everything but its parameters (hashable, a jit static)."""
+    """The static shape of a model: everything but its parameters (hashable, a jit static).
+
+    `latent_dim` is the number of learned latent features; `latent_size` the latent's full size
+    (the lift's: a dictionary lift adds its classical coordinates).
+    """
 
     obs_dim: int
     input_dim: int
@@ -70,20 +52,27 @@ class ModelSpec:
     dt: float = 0.1
     a_scale: float = 0.99
     b_init_std: float = 0.01
+    lift: pieces.Lift = pieces.DEFAULTS["lift"]
+    readout: pieces.Readout = pieces.DEFAULTS["readout"]
+    operator: pieces.Operator = pieces.DEFAULTS["operator"]
 
     def __post_init__(self):
         _check_numbers(self)
         if self.discretization not in tuple(Discretization):
             raise ValueError(f"discretization={self.discretization!r}; allowed: {[d.value for d in Discretization]}")
         object.__setattr__(self, "discretization", Discretization(self.discretization))
+        for name, kind in PIECES.items():
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{name}={getattr(self, name)!r} is not a {kind.__name__}")
 
     @property
-    def encoder(self) -> MLP:
-        return MLP(self.obs_dim, self.hidden, self.depth, self.latent_dim)
+    def latent_size(self) -> int:
+        return self.lift.size(self)
 
     @property
-    def decoder(self) -> MLP:
-        return MLP(self.latent_dim, self.hidden, self.depth, self.obs_dim)
+    def uses_data(self) -> bool:
+        """Whether initialising the parameters reads the training data (a least-squares start)."""
+        return any(getattr(getattr(self, name), "uses_data", False) for name in PIECES)
 
 
 def _check_numbers(spec: ModelSpec) -> None:
@@ -103,32 +92,64 @@ def _check_numbers(spec: ModelSpec) -> None:
         raise ValueError(f"dt={spec.dt!r} must be > 0")
 
 
-def init_params(spec: ModelSpec, key: jax.Array) -> Params:
-    """Encoder/decoder in PyTorch's default init; A~ = a_scale x polar factor of N(0, 1/N_l); B~ small."""
+def spec_record(spec: ModelSpec) -> dict:
+    """The spec as plain values: its fields, each piece as a config node (`pieces.record`)."""
+    record = {}
+    for f in dataclasses.fields(spec):
+        value = getattr(spec, f.name)
+        record[f.name] = pieces.record(value) if f.name in PIECES else (str(value) if isinstance(value, enum.Enum) else value)
+    return record
+
+
+def spec_from_record(record: dict, trusted: bool | tuple = ()) -> ModelSpec:
+    """The spec of `spec_record`; a record from before the pieces existed has the paper's. `trusted`
+    as in `pieces.build`. A missing or invalid field is a `KeyError`, `TypeError` or `ValueError`."""
+    values = {}
+    for f in dataclasses.fields(ModelSpec):
+        if f.name in PIECES:
+            node = record.get(f.name, pieces.record(pieces.DEFAULTS[f.name]))
+            values[f.name] = pieces.build(node, PIECES[f.name], f"model.{f.name}", trusted)
+        elif f.name in record or f.default is dataclasses.MISSING:
+            values[f.name] = record[f.name]
+    return ModelSpec(**values)
+
+
+def fit_pieces(spec: ModelSpec, data: pieces.FitData) -> tuple[ModelSpec, dict]:
+    """The spec with its lift's options resolved on the training `data` (on the host, in NumPy: a
+    cross-validated dictionary), and what its pieces' `init` needs of that fit (arrays)."""
+    lift, fitted = spec.lift.fit(spec, data)
+    spec = dataclasses.replace(spec, lift=lift)
+    check_pieces(spec)
+    return spec, fitted
+
+
+def check_pieces(spec: ModelSpec) -> None:
+    """Refuse (a one-line `ValueError`) pieces that do not go together (e.g. a classical start
+    without a classical dictionary)."""
+    for name in PIECES:
+        getattr(spec, name).check(spec)
+
+
+def init_params(spec: ModelSpec, key: jax.Array, data=None, fitted: dict | None = None) -> Params:
+    """The pieces' initial parameters (the paper's: encoder and decoder in PyTorch's default init,
+    A~ = a_scale x polar factor of N(0, 1/N_l), B~ small). `fitted` is `fit_pieces`' (None: shapes
+    only), `data` the scaled training trajectories `(ys, us)` for the pieces that start from a fit."""
     k_enc, k_dec, k_a, k_b = jax.random.split(key, 4)
-    n_l = spec.latent_dim
-    g = jax.random.normal(k_a, (n_l, n_l)) / jnp.sqrt(n_l)
-    u_, _, vt = jnp.linalg.svd(g)
-    a = spec.a_scale * (u_ @ vt)
-    b = spec.b_init_std * jax.random.normal(k_b, (spec.input_dim, n_l, n_l))
-    if spec.discretization == "expm":  # generators whose first-order step is the Euler init
-        a, b = (a - jnp.eye(n_l)) / spec.dt, b / spec.dt
-    return {
-        "encoder": spec.encoder.init(k_enc, jnp.zeros((spec.obs_dim,)))["params"],
-        "decoder": spec.decoder.init(k_dec, jnp.zeros((n_l,)))["params"],
-        "A": a,
-        "B": b,
-    }
+    lift = spec.lift.init(spec, k_enc, fitted)
+    encoded = None if data is None else pieces.Encoded(
+        tuple(spec.lift(spec, lift, y) for y in data[0]), tuple(data[0]), tuple(data[1]))
+    return {"encoder": lift, "decoder": spec.readout.init(spec, k_dec, fitted, encoded),
+            **spec.operator.init(spec, k_a, k_b, fitted, encoded)}
 
 
 def encode(spec: ModelSpec, params: Params, y: jax.Array) -> jax.Array:
-    """`(..., n) -> (..., N_l)`."""
-    return spec.encoder.apply({"params": params["encoder"]}, y)
+    """`(..., n) -> (..., N)`: the lift."""
+    return spec.lift(spec, params["encoder"], y)
 
 
 def decode(spec: ModelSpec, params: Params, z: jax.Array) -> jax.Array:
-    """`(..., N_l) -> (..., n)`."""
-    return spec.decoder.apply({"params": params["decoder"]}, z)
+    """`(..., N) -> (..., n)`: the readout."""
+    return spec.readout(spec, params["decoder"], z)
 
 
 def step_matrix(spec: ModelSpec, params: Params, u: jax.Array) -> jax.Array:
@@ -138,7 +159,7 @@ def step_matrix(spec: ModelSpec, params: Params, u: jax.Array) -> jax.Array:
     if spec.discretization == "euler":
         return generator
     return jax.vmap(jax.scipy.linalg.expm)(
-        (generator * spec.dt).reshape(-1, spec.latent_dim, spec.latent_dim)
+        (generator * spec.dt).reshape(-1, spec.latent_size, spec.latent_size)
     ).reshape(generator.shape)
 
 

@@ -13,6 +13,7 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from omegaconf import OmegaConf
 
@@ -29,6 +30,7 @@ from tcblran_jax import loading as loading_lib
 from tcblran_jax import loggers as loggers_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
+from tcblran_jax import pieces
 from tcblran_jax import systems as systems_lib
 from tcblran_jax import train as train_lib
 from tcblran_jax import trainer as trainer_lib
@@ -75,22 +77,47 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
 
 
 def model_spec(cfg: config_lib.Config, dataset: data_lib.Dataset) -> model_lib.ModelSpec:
+    """The spec of `cfg.model` on `dataset`'s dimensions (its pieces not yet fitted: `fitted_model`)."""
     return loading_lib.run_spec(cfg, obs_dim=dataset.obs_dim, input_dim=dataset.input_dim, dt=dataset.dt)
 
 
+def fitted_model(cfg: config_lib.Config, dataset: data_lib.Dataset) -> tuple[model_lib.ModelSpec, train_lib.Start]:
+    """The run's spec with its pieces fitted on the training data (a dictionary lift's
+    cross-validated dictionary), and what their initialisation reads (`train.Start`)."""
+    spec = model_spec(cfg, dataset)
+    data = pieces.FitData(tuple(y for y, _ in dataset.train_trajectories), tuple(u for _, u in dataset.train_trajectories),
+                          np.asarray(dataset.scaler.low), np.asarray(dataset.scaler.span))
+    try:
+        spec, fitted = model_lib.fit_pieces(spec, data)
+    except ValueError as err:  # pieces that do not go together, or a fit the data cannot give
+        raise config_lib.ConfigError(f"model: {err}") from None
+    if not (spec.uses_data or spec.operator.refits):
+        return spec, train_lib.Start(data=None, fitted=fitted)
+    arrays = (tuple(jnp.asarray(y, jnp.float32) for y in data.scaled()), tuple(jnp.asarray(u, jnp.float32) for u in data.us))
+    return spec, train_lib.Start(data=arrays, fitted=fitted)
+
+
 def loss_weights(cfg: config_lib.Config, dataset: data_lib.Dataset) -> losses_lib.LossWeights:
-    """The loss of `cfg.model`; the stability penalty checks inputs up to the data's largest |u|."""
+    """The loss of `cfg.model` with its extra terms; the stability penalty checks inputs up to the
+    data's largest |u|."""
     u_bound = max(float(np.max(np.abs(u))) for _, u in dataset.train_trajectories)
-    return config_lib.same_named(losses_lib.LossWeights, cfg.model, u_bound=u_bound)
+    try:
+        terms = tuple((name, pieces.build(node, pieces.Term, f"model.terms.{name}", trusted=True))
+                      for name, node in sorted(cfg.model.terms.items()))
+    except pieces.PieceError as err:
+        raise config_lib.ConfigError(str(err)) from None
+    return config_lib.same_named(losses_lib.LossWeights, cfg.model, u_bound=u_bound, terms=terms)
 
 
-def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset) -> train_lib.StepConfig:
+def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset,
+                spec: model_lib.ModelSpec | None = None) -> train_lib.StepConfig:
+    """The static step of `cfg` on `dataset`, with `spec` (default `model_spec`: its pieces unfitted)."""
     lengths = [y.shape[0] for y, _ in dataset.train_trajectories]
     n_train = min(lengths)
     where = "the data" if len(set(lengths)) == 1 else "the shortest training episode"
     config_lib.check_window(cfg, n_train, f"the {n_train} training samples of {where}")
     blocks = sum(windows_lib.num_blocks(y.shape[0], cfg.train.batch_size) for y, _ in dataset.train_trajectories)
-    return config_lib.same_named(train_lib.StepConfig, cfg.train, spec=model_spec(cfg, dataset),
+    return config_lib.same_named(train_lib.StepConfig, cfg.train, spec=spec or model_spec(cfg, dataset),
                        weights=loss_weights(cfg, dataset), num_blocks=blocks, tc_start_epoch=cfg.model.tc_start_epoch,
                        decay_epochs=tuple(cfg.train.decay_epochs))
 
@@ -214,7 +241,8 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
         dataset = build_dataset(cfg)
     if dataset.eval_y is not None:  # an undefined metric is refused before any training
         eval_lib.check_targets(dataset.eval_y, dataset.state_basis)
-    step_cfg = step_config(cfg, dataset)
+    spec, start = fitted_model(cfg, dataset)
+    step_cfg = step_config(cfg, dataset, spec)
     if not cfg.run.overwrite:  # overwrite removes the checkpoints below
         trainer_lib.check_resumable(cfg, out_dir, is_this_run)
     takeover.apply()  # every refusal is behind: the folder is this run's
@@ -223,7 +251,7 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
     ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
     ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, trainer_lib.CHECKPOINTS))
     try:  # the last checkpoint is written while the run is evaluated, and on disk before its results
-        state, train_info = trainer_lib.train(cfg, dataset, out_dir, ckpts, step_cfg, fp, clock, is_this_run)
+        state, train_info = trainer_lib.train(cfg, dataset, out_dir, ckpts, step_cfg, fp, clock, is_this_run, start)
         results = scored(cfg, dataset, step_cfg.spec, state, fp, digest, clock)
     finally:
         with clock.phase("checkpoint"):
@@ -256,7 +284,8 @@ def scored(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train
     """The results of a trained state: what ran, on what data, and (with test arrays) its scores and the peers'."""
     diverged = [{"seed": s, "epoch": int(state.diverged_epoch[s])} for s in range(cfg.train.seeds) if state.diverged[s]]
     record = data_record(dataset) | ({} if digest is None else {"sha256": digest})
-    results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": record, "diverged": diverged}
+    results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": record, "diverged": diverged,
+               "model": model_lib.spec_record(spec)}
     if dataset.eval_y is None:
         log.info("the data file has no test arrays: no evaluation")
         return results

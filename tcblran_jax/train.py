@@ -20,7 +20,17 @@ from jax.sharding import Mesh, PartitionSpec
 from tcblran_jax import averaging
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
+from tcblran_jax import pieces
 from tcblran_jax.windows import Windows
+
+
+class Start(NamedTuple):
+    """What initialising the pieces reads (`run.fitted_model`): `fitted`, the host-side fit of the
+    pieces (arrays; `{}` for the paper's), and `data`, the scaled training trajectories `(ys, us)`
+    (None where no piece reads them)."""
+
+    data: Any = None
+    fitted: Any = None
 
 
 class TrainState(NamedTuple):
@@ -72,11 +82,24 @@ class StepConfig:
             return v
 
         average = [averaging.parameter_average(self.ema_decay)] if self.ema_decay > 0 else []
+        frozen = [optax.masked(optax.set_to_zero(), lambda p: frozen_leaves(self.spec, p))] if has_constants(self.spec) else []
         return optax.chain(
             optax.clip_by_global_norm(self.grad_clip),
             optax.adamw(schedule, weight_decay=self.weight_decay),
+            *frozen,  # after AdamW: its weight decay moves no constant either
             *average,
         )
+
+
+def has_constants(spec: model_lib.ModelSpec) -> bool:
+    """Whether a piece of `spec` holds constants the optimiser must leave alone (a fixed dictionary)."""
+    return spec.lift.has_constants or spec.readout.has_constants
+
+
+def frozen_leaves(spec: model_lib.ModelSpec, params):
+    """True for each leaf of `params` that is a constant of its piece."""
+    return {"encoder": spec.lift.frozen(params["encoder"]), "decoder": spec.readout.frozen(params["decoder"]),
+            "A": False, "B": False}
 
 
 # The numbers a compiled chunk takes as arguments rather than constants, so that grid settings
@@ -130,7 +153,7 @@ def train_step(state: TrainState, batch: Windows, epoch, *, cfg: StepConfig) -> 
         cfg.spec, state.params, batch, cfg.weights, tc_on
     )
     updates, opt_state = cfg.optimizer.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
+    params = cfg.spec.operator.project(cfg.spec, optax.apply_updates(state.params, updates))
     ok = jnp.isfinite(loss) & _all_finite(params) & ~state.diverged
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
     newly_diverged = ~ok & ~state.diverged
@@ -196,24 +219,38 @@ def run_chunk(state, windows, first_epoch, hyper, *, cfg: StepConfig, num_epochs
         state, windows, first_epoch, hyper)
 
 
-def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig) -> TrainState:
+def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig, start: Start = Start()) -> TrainState:
     """Stacked training states (host arrays): parameters, optimiser state, divergence flags, shuffle keys.
 
     Each seed is one call of a single compiled one-seed program (per `compile_key(cfg)`: the
     optimiser state's structure does not depend on the traced values). Vmapped, the same init
     compiled for 5 s on a 2-core CPU (the random draws), against 2 s for one seed and
-    milliseconds per call; the numbers are the same either way.
+    milliseconds per call; the numbers are the same either way. `start` is what the pieces'
+    initialisation reads.
     """
     key = compile_key(cfg)
-    states = [_init_seed(init_keys[s], shuffle_keys[s], cfg=key) for s in range(init_keys.shape[0])]
+    states = [_init_seed(init_keys[s], shuffle_keys[s], start.data, start.fitted, cfg=key)
+              for s in range(init_keys.shape[0])]
     return jax.tree.map(lambda *leaves: np.stack(leaves), *states)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _init_seed(init_key, shuffle_key, *, cfg: StepConfig) -> TrainState:
-    params = model_lib.init_params(cfg.spec, init_key)
+def _init_seed(init_key, shuffle_key, data, fitted, *, cfg: StepConfig) -> TrainState:
+    params = model_lib.init_params(cfg.spec, init_key, data, fitted)
     return TrainState(params=params, opt_state=cfg.optimizer.init(params), diverged=jnp.zeros((), bool),
                       diverged_epoch=jnp.full((), -1, jnp.int32), shuffle_key=jax.random.key_data(shuffle_key))
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def finalize_seeds(params, data, *, spec: model_lib.ModelSpec):
+    """Every seed's parameters after its operator's `finalize` on the scaled training trajectories
+    `data = (ys, us)` (a least-squares operator's refit on all of them)."""
+
+    def one(p):
+        zs = tuple(model_lib.encode(spec, p, y) for y in data[0])
+        return spec.operator.finalize(spec, p, pieces.Encoded(zs, tuple(data[0]), tuple(data[1])))
+
+    return jax.vmap(one)(params)
 
 
 def windows_to_device(windows: Windows, horizon: int) -> Windows:

@@ -85,7 +85,8 @@ def num_epochs(cfg: config_lib.Config, steps_per_epoch: int) -> int:
 
 def plan(cfg: config_lib.Config, step_cfg: train_lib.StepConfig, fingerprint: str) -> Plan:
     max_devices = cfg.run.devices
-    if step_cfg.spec.discretization == "expm" and jax.default_backend() == "cpu":
+    solves = step_cfg.spec.discretization == "expm" or step_cfg.spec.operator.solves
+    if solves and jax.default_backend() == "cpu":
         max_devices = 1  # batched LAPACK calls (expm's solve) hung when two host devices ran them at once
     batching = cfg.run.batching or devices_lib.default_batching(step_cfg)
     return Plan(step_cfg=step_cfg, mesh=devices_lib.seed_mesh(cfg.train.seeds, max_devices), batching=str(batching),
@@ -100,10 +101,11 @@ def device_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows:
     return devices_lib.replicate(train_lib.windows_to_device(windows, horizon), plan.mesh)
 
 
-def fresh_state(cfg: config_lib.Config, step_cfg: train_lib.StepConfig) -> train_lib.TrainState:
+def fresh_state(cfg: config_lib.Config, step_cfg: train_lib.StepConfig,
+                init: train_lib.Start = train_lib.Start()) -> train_lib.TrainState:
     """The stacked initial states of `train.seeds` seeds, as host arrays (`train.init_seeds`)."""
     init_keys, shuffle_keys = train_lib.seed_keys(cfg.train.seed, cfg.train.seeds)
-    return train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg)
+    return train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg, start=init)
 
 
 def restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like: train_lib.TrainState, out_dir: str):
@@ -210,11 +212,14 @@ def checkpoint_due(epoch: int, total: int, run: config_lib.RunConfig, since_last
     return epoch == total or (epoch % run.checkpoint_every == 0 and since_last_s >= run.checkpoint_min_s)
 
 
-def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock):
+def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock,
+                 init: train_lib.Start = train_lib.Start()):
     """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`: `(final state, checkpoints written)`.
 
     A SIGINT or SIGTERM lets the chunk in flight finish; its state is checkpointed (and on disk)
-    before `Stopped` is raised, so `run.resume=true` continues exactly there.
+    before `Stopped` is raised, so `run.resume=true` continues exactly there. After the last
+    epoch, and before its checkpoint, the operator's `finalize` runs on the training data
+    `init.data` (a least-squares refit).
     """
     rows = read_metrics(metrics_path, start)
     lines = [json.dumps(row) for row in rows]  # each row serialized once: the file is rewritten per chunk
@@ -248,6 +253,9 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
                     for writer in writers:
                         writer.write(new)
                 epoch += n
+                if epoch == plan.epochs and plan.step_cfg.spec.operator.refits:
+                    state = state._replace(params=train_lib.finalize_seeds(state.params, init.data,
+                                                                           spec=plan.step_cfg.spec))
                 if checkpoint_due(epoch, plan.epochs, cfg.run, time.perf_counter() - last_save):
                     save()
                     saves, last_save, saved_at = saves + 1, time.perf_counter(), epoch
@@ -266,9 +274,10 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
 
 def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_lib.Checkpoints,
           step_cfg: train_lib.StepConfig, fingerprint: str, clock: PhaseClock,
-          is_this_run) -> tuple[train_lib.TrainState, dict]:
+          is_this_run, init: train_lib.Start = train_lib.Start()) -> tuple[train_lib.TrainState, dict]:
     """Train `train.seeds` models as one program into `out_dir`, checkpointing into `ckpts` and
-    resuming from it (its checkpoints' meta accepted by `is_this_run`).
+    resuming from it (its checkpoints' meta accepted by `is_this_run`); `init` is what the pieces'
+    initialisation reads (`run.fitted_model`).
 
     Returns the stacked final state (host arrays) and how it ran (devices, steps per epoch, the
     epoch it resumed at); `clock` gets the phases' seconds. The last checkpoint may still be
@@ -280,13 +289,14 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_li
         run_plan = plan(cfg, step_cfg, fingerprint)
         windows = device_windows(dataset, run_plan)
         with clock.phase("init"):
-            state = fresh_state(cfg, step_cfg)
+            state = fresh_state(cfg, step_cfg, init)
         with clock.phase("restore"):
             state, start, meta = resume(run_plan, ckpts, state, out_dir, is_this_run)
         if meta is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
             clock.add_trained(meta)
         state = devices_lib.shard_seeds(state, run_plan.mesh)
-        state, saves = train_chunks(cfg, run_plan, state, windows, start, ckpts, os.path.join(out_dir, METRICS), clock)
+        state, saves = train_chunks(cfg, run_plan, state, windows, start, ckpts, os.path.join(out_dir, METRICS), clock,
+                                    init)
         host_state = jax.tree.map(np.asarray, state)
     info = {"devices": int(run_plan.mesh.size), "steps_per_epoch": step_cfg.num_blocks, "checkpoints": saves}
     return host_state, info | ({} if meta is None else {"resumed_at_epoch": start})

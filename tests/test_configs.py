@@ -70,6 +70,10 @@ def test_the_top_level_conf_is_the_one_tree_and_the_wheel_lists_every_folder_of_
     folders = {"experiments." + os.path.relpath(root, REPO).replace(os.sep, ".") for root, _, _ in os.walk(CONF_DIR)
                if "__pycache__" not in root}
     assert folders == {p for p in setuptools["packages"] if p.startswith("experiments.conf")}
+    code = {os.path.relpath(root, REPO).replace(os.sep, ".") for top in ("tcblran_jax", "tcblran_studies", "tcblran_bench",
+                                                                          "experiments")
+            for root, _, names in os.walk(os.path.join(REPO, top)) if "__init__.py" in names}
+    assert code == {p for p in setuptools["packages"] if not p.startswith("experiments.conf")}
 
 
 @pytest.mark.parametrize("name", sorted(EXPERIMENTS))

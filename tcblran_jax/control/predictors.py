@@ -89,8 +89,9 @@ def _scaled(p, y):
 
 
 def _head(head_spec, p, z):
-    """The state `(d,)` of one latent state `z (N_l,)`: the decoder with the state head folded in."""
-    return model_lib.decode(head_spec, {"decoder": p["head"]}, z) + p["offset"]
+    """The state `(d,)` of one latent state `z (N_l,)`: the readout with the state head folded in
+    (`p["fold"]` is the identity where it could be folded, the head's matrix where it could not)."""
+    return model_lib.decode(head_spec, {"decoder": p["head"]}, z) @ p["fold"] + p["offset"]
 
 
 def _row(a):
@@ -113,15 +114,18 @@ def _ensemble_jacobian(static, p, y, u):
 
 
 def _state_head(spec, net, low, span, basis):
-    """The decoder with unscaling and the rotation back folded into its last layer: it outputs the
-    states `d` directly instead of the `n` observations (`(y + 1) span/2 + low` is affine in `y`)."""
-    last = f"dense{spec.depth}"
+    """The readout with unscaling and the rotation back folded into it (`Readout.fold`): it outputs
+    the states `d` directly instead of the `n` observations (`(y + 1) span/2 + low` is affine in `y`).
+    Returns the head's spec, its parameters, the matrix applied after it (the identity where the
+    readout folded it in) and the offset."""
     n = basis.shape[0]
-    fold = jnp.broadcast_to(span, (n,))[:, None] / 2.0 * basis  # (n, d)
-    layer = net["decoder"][last]
-    head = dict(net["decoder"]) | {last: {"kernel": (layer["kernel"] @ fold).astype(jnp.float32),
-                                          "bias": (layer["bias"] @ fold).astype(jnp.float32)}}
-    return head, jnp.broadcast_to(span / 2.0 + low, (n,)) @ basis
+    matrix = jnp.broadcast_to(span, (n,))[:, None] / 2.0 * basis  # (n, d)
+    offset = jnp.broadcast_to(span / 2.0 + low, (n,)) @ basis
+    folded = spec.readout.fold(spec, net["decoder"], matrix)
+    if folded is None:
+        return spec, net["decoder"], matrix.astype(jnp.float32), offset
+    head_spec, head = folded
+    return head_spec, head, jnp.eye(basis.shape[1], dtype=jnp.float32), offset
 
 
 def learned_predictor(model: LearnedModel, state_basis, ensemble: str | None = None) -> Predictor:
@@ -131,11 +135,11 @@ def learned_predictor(model: LearnedModel, state_basis, ensemble: str | None = N
     basis = jnp.asarray(state_basis)
     _check_basis(basis, model.obs_dim)
     S, low, span = model.num_seeds, jnp.asarray(model.low), jnp.asarray(model.span)
-    head, offset = jax.vmap(functools.partial(_state_head, model.spec), in_axes=(0, None, None, None))(
-        model.params, low, span, basis)
-    p = {"net": model.params, "head": head, "offset": offset,
+    head_spec = _state_head(model.spec, jax.tree.map(lambda a: a[0], model.params), low, span, basis)[0]
+    head, fold, offset = jax.vmap(lambda net: _state_head(model.spec, net, low, span, basis)[1:])(model.params)
+    p = {"net": model.params, "head": head, "fold": fold, "offset": offset,
          **{k: jnp.broadcast_to(v, (S, *v.shape)) for k, v in (("low", low), ("span", span), ("basis", basis))}}
-    static = (model.spec, dataclasses.replace(model.spec, obs_dim=basis.shape[1]), model.reencode_every)
+    static = (model.spec, head_spec, model.reencode_every)
     chained = model.reencode_every is None  # re-encoding breaks the latent chain: jax.jacfwd then
     if how is not None:
         return Predictor(_ensemble_states, (*static, model.kept, how), p, model.input_dim,

@@ -1,0 +1,151 @@
+"""Operators: how the latent operators `A~, B~_i` of `z+ = (A~ + sum_i u_i B~_i) z` are obtained.
+
+- `FreeOperator` (the paper's): free parameters learned by gradient descent, started from the
+  paper's init (`start="random"`) or from the lift's classical model (`start="classical"`: EDMDc's
+  or bilinear EDMD's operators on the dictionary, the paper's init on the learned features, zero
+  between them, so that with a classical readout the model starts as the classical one).
+- `LeastSquaresOperator`: `A~, B~_i` in closed form, ridge least squares on each batch's encoded
+  one-step transitions, differentiable, so the lift is trained through the fit (EDMD in the loop of
+  a Koopman autoencoder: Otto and Rowley, 2019; Takeishi et al., 2017); optionally refitted once on
+  all the training data after training. `form="linear"` fits EDMDc's form (the input enters
+  through the constant coordinate only), `"bilinear"` the full bilinear form.
+
+A lift with a constant coordinate keeps it: every operator holds its row at `e_c` (A) and zero (B).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from tcblran_jax.pieces.base import Operator
+from tcblran_jax.pieces.solve import ridge_solve
+
+FORMS = ("bilinear", "linear")
+
+
+def paper_init(spec, key_a, key_b, size: int):
+    """A~ = a_scale x the polar factor of N(0, 1/size); B~ ~ N(0, b_init_std^2) (generators under expm)."""
+    g = jax.random.normal(key_a, (size, size)) / jnp.sqrt(size)
+    u_, _, vt = jnp.linalg.svd(g)
+    a = spec.a_scale * (u_ @ vt)
+    b = spec.b_init_std * jax.random.normal(key_b, (spec.input_dim, size, size))
+    if spec.discretization == "expm":  # generators whose first-order step is the Euler init
+        a, b = (a - jnp.eye(size)) / spec.dt, b / spec.dt
+    return a, b
+
+
+def keep_constant(spec, params):
+    """`params` with the lift's constant coordinate's row held: `A[c] = e_c`, `B[:, c] = 0`."""
+    c = spec.lift.constant_index
+    if c is None:
+        return params
+    a = params["A"].at[c].set(jnp.zeros_like(params["A"][c]).at[c].set(1.0))
+    return params | {"A": a, "B": params["B"].at[:, c].set(0.0)}
+
+
+@dataclasses.dataclass(frozen=True)
+class FreeOperator(Operator):
+    """Learned `A~, B~_i`; `start`: "random" (the paper's init) or "classical" (see the module)."""
+
+    start: str = "random"
+
+    def __post_init__(self):
+        if self.start not in ("random", "classical"):
+            raise ValueError(f"start={self.start!r}; allowed: ['random', 'classical']")
+
+    def check(self, spec):
+        if self.start == "classical" and not (spec.lift.constant_index == 0 and getattr(spec.lift, "rank", 0)
+                                              and spec.discretization == "euler"):
+            raise ValueError("FreeOperator(start=classical) starts from a classical dictionary's operators: it needs a "
+                             "DictionaryLift with the constant and state coordinates, and model.discretization=euler")
+
+    def init(self, spec, key_a, key_b, fitted, encoded):
+        if self.start == "random":
+            a, b = paper_init(spec, key_a, key_b, spec.latent_size)
+            return keep_constant(spec, {"A": a, "B": b})
+        size, learned = spec.latent_size, spec.latent_size - spec.lift.dictionary_size()
+        a = jnp.zeros((size, size))
+        b = jnp.zeros((spec.input_dim, size, size))
+        if fitted:
+            a_c, b_c = fitted["operator"]["A"], fitted["operator"]["B"]
+            p = a_c.shape[0]
+            a, b = a.at[:p, :p].set(a_c), b.at[:, :p, :p].set(b_c)
+        if learned:
+            a_l, b_l = paper_init(spec, key_a, key_b, learned)
+            a, b = a.at[-learned:, -learned:].set(a_l), b.at[:, -learned:, -learned:].set(b_l)
+        return keep_constant(spec, {"A": a.astype(jnp.float32), "B": b.astype(jnp.float32)})
+
+    def project(self, spec, params):
+        return keep_constant(spec, params)
+
+
+@dataclasses.dataclass(frozen=True)
+class LeastSquaresOperator(Operator):
+    """`A~, B~_i` by ridge least squares (relative ridge `ridge`, see `solve.ridge_solve`) on every
+    batch's encoded one-step transitions; `refit`: once more on all the training data at the end."""
+
+    ridge: float = 1e-6
+    form: str = "bilinear"
+    refit: bool = True
+    solves = True
+    uses_data = True
+
+    @property
+    def refits(self) -> bool:
+        return self.refit
+
+    def __post_init__(self):
+        if not (isinstance(self.ridge, (int, float)) and self.ridge > 0):
+            raise ValueError(f"ridge={self.ridge!r} must be > 0 (the batch's fit must be well posed)")
+        if self.form not in FORMS:
+            raise ValueError(f"form={self.form!r}; allowed: {list(FORMS)}")
+
+    def check(self, spec):
+        if spec.discretization != "euler":
+            raise ValueError("LeastSquaresOperator fits the Euler form: model.discretization=euler")
+        if self.form == "linear" and spec.lift.constant_index is None:
+            raise ValueError("LeastSquaresOperator(form=linear) needs a lift with a constant coordinate")
+
+    def fit(self, spec, z, u, z_next, weights=None):
+        """`{"A", "B"}` minimising the ridge-weighted one-step error of `z (T, N)`, `u (T, m)` -> `z_next`."""
+        n, m = z.shape[-1], u.shape[-1]
+        if self.form == "bilinear":
+            design = jnp.concatenate([z, (u[:, :, None] * z[:, None, :]).reshape(z.shape[0], m * n)], axis=1)
+        else:
+            design = jnp.concatenate([z, u], axis=1)
+        w = ridge_solve(design, z_next, self.ridge, weights)
+        a = w[:n].T
+        if self.form == "bilinear":
+            b = w[n:].reshape(m, n, n).transpose(0, 2, 1)
+        else:
+            b = jnp.zeros((m, n, n), w.dtype).at[:, :, spec.lift.constant_index].set(w[n:])
+        return keep_constant(spec, {"A": a, "B": b})
+
+    def fit_encoded(self, spec, encoded):
+        z = jnp.concatenate([zs[:-1] for zs in encoded.zs])
+        z_next = jnp.concatenate([zs[1:] for zs in encoded.zs])
+        return self.fit(spec, z, jnp.concatenate(encoded.us), z_next)
+
+    def init(self, spec, key_a, key_b, fitted, encoded):
+        if encoded is None:
+            size = spec.latent_size
+            return {"A": jnp.zeros((size, size)), "B": jnp.zeros((spec.input_dim, size, size))}
+        return self.fit_encoded(spec, encoded)
+
+    def for_batch(self, spec, params, encode, batch):
+        y, u, mask = batch
+        steps = u.shape[1]
+        z = encode(y[:, : steps + 1])  # (M, K+1, N)
+        flat = lambda a: a.reshape(-1, a.shape[-1])  # noqa: E731
+        weights = (mask[:, 1 : steps + 1] & mask[:, :steps]).reshape(-1).astype(z.dtype)
+        fitted = self.fit(spec, flat(z[:, :-1]), flat(u), flat(z[:, 1:]), weights)
+        return params | fitted
+
+    def project(self, spec, params):
+        return keep_constant(spec, params)
+
+    def finalize(self, spec, params, encoded):
+        return params | self.fit_encoded(spec, encoded) if self.refit else params

@@ -34,3 +34,8 @@ def parameter_average(decay: float) -> optax.GradientTransformation:
 def averaged(opt_state) -> Any | None:
     """The parameter average held in a chain's optimiser state, or None if it holds none."""
     return next((s.average for s in opt_state if isinstance(s, AverageState)), None)
+
+
+def replace_average(opt_state, average):
+    """A chain's optimiser state with its parameter average replaced by `average`."""
+    return type(opt_state)(AverageState(average) if isinstance(s, AverageState) else s for s in opt_state)

@@ -109,6 +109,7 @@ class TrainConfig:
     weight_decay: float = 0.1
     grad_clip: float = 0.05
     ema_decay: float = 0.0  # evaluate a moving average of the parameters with this decay per step (0: off, the paper)
+    early_stopping: bool = False  # keep the epoch of lowest validation error on held-out trajectories (docs/method.md)
 
 
 @dataclasses.dataclass

@@ -100,6 +100,7 @@ class Dataset:
     eval_u: np.ndarray | None
     info: dict
     extra_train: tuple = ()  # further training trajectories `((y, u), ...)`, raw like y_train
+    stop_train: tuple = ()  # held-out trajectories `((y, u), ...)` like the training ones: early stopping's
 
     @property
     def train_trajectories(self) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -137,13 +138,15 @@ def simulated_dataset(
     eval_ics: str = "dataset_tail",
     split: str = "test",
     train_trajectories: int = 1,
+    stop_trajectories: int = 0,
 ) -> Dataset:
     """Simulate, lift, add noise, scale on the fit window, and build the evaluation set
     (docs/method.md §3-5).
 
     `train_trajectories > 1` adds trajectories of `n_train` samples (see `extra_trajectories`); the
-    first trajectory and the evaluation sets are unchanged. `split` and `eval_ics` choose the
-    evaluation initial conditions (see `evaluation_set`).
+    first trajectory and the evaluation sets are unchanged. `stop_trajectories` more, drawn alike
+    with their own key, are held out for early stopping (`stop_train`). `split` and `eval_ics`
+    choose the evaluation initial conditions (see `evaluation_set`).
     """
     if not 2 <= n_train <= num_samples:
         raise DataError(f"n_train={n_train} must lie in [2, num_samples={num_samples}]")
@@ -157,14 +160,16 @@ def simulated_dataset(
     variance = 0.0 if snr_db is None else noise_variance(y_clean, snr_db)
     extra = extra_trajectories(system, jax.random.fold_in(key, 7), x[:n_train], q, count=train_trajectories - 1,
                                dt=dt, inputs=inputs, variance=variance)
+    stop = extra_trajectories(system, jax.random.fold_in(key, 13), x[:n_train], q, count=stop_trajectories,
+                              dt=dt, inputs=inputs, variance=variance)
     source, k_eval = split_source(system, split, x, k_eval, k_val, dt=dt, inputs=inputs)
     eval_x, eval_u = evaluation_set(system, source, k_eval, num_eval=num_eval, n_train=n_train, eval_ics=eval_ics,
                                     eval_steps=eval_steps, dt=dt, inputs=inputs)
     info = {"system": system.name, "noise_variance": variance, "snr_db": snr_db, "split": split,
-            "train_trajectories": train_trajectories}
+            "train_trajectories": train_trajectories} | ({"stop_trajectories": stop_trajectories} if stop else {})
     scaler = Scaler.fit(np.concatenate([y_train, *(y for y, _ in extra)]), per_channel_scaling)
     return Dataset(y_train=y_train, u_train=u_train, scaler=scaler, state_basis=q, dt=dt, eval_y=eval_x @ q.T,
-                   eval_u=eval_u, info=info, extra_train=extra)
+                   eval_u=eval_u, info=info, extra_train=extra, stop_train=stop)
 
 
 def split_source(system, split: str, x, k_test, k_val, *, dt, inputs):

@@ -253,22 +253,32 @@ def file_dataset(
     min_samples: int = 2,
     split: str = "test",
     eval_steps: int = 250,
+    stop: bool = False,
 ) -> Dataset:
     """A dataset from a user's trajectory file or folder; observations are the states (identity basis).
 
     Every training episode is one training trajectory (episode 0 `y_train`, the rest `extra_train`:
     no window crosses two), cut to its first `n_train` samples (None: all); noise as in
     `noisy_episodes`; the scaler is fit on every training episode. The split: see `_evaluation_set`.
+    `stop` holds the last training episode out, for early stopping (`stop_train`).
     """
     full = load_episodes(path, min_samples=min_samples)
     ep, eval_y, eval_u = _evaluation_set(full, split, eval_steps, path)
     noisy, variance = noisy_episodes(key, ep.ys, snr_db)
     train = [_first_samples(y, u, n_train, name) for y, u, name in zip(noisy, ep.us, ep.names)]
+    held = []
+    if stop:  # early stopping holds out the last training episode
+        if len(train) < 2:
+            raise DataError(f"train.early_stopping=true holds out the last training episode, and data.path={path!r} "
+                            f"gives {len(train)}: give 2 or more training episodes, or train.early_stopping=false")
+        train, held = train[:-1], train[-1:]
     _check_windows_memory(train, min_samples)
     info = {"system": "from_file", "path": os.path.abspath(path), "snr_db": snr_db, "split": str(split),
             "episodes": len(train), "noise_variance": variance}
     if split == "validation":
         info["held_out"] = full.names[-1]
+    if stop:
+        info["stop_episode"] = ep.names[-1]
     return Dataset(
         y_train=train[0][0],
         u_train=train[0][1],
@@ -279,4 +289,5 @@ def file_dataset(
         eval_u=eval_u,
         info=info,
         extra_train=tuple(train[1:]),
+        stop_train=tuple(held),
     )

@@ -228,9 +228,14 @@ def from_run(run_dir: str, results: dict, allowed_targets=()) -> LearnedModel:
 def recorded_spec(results: dict, cfg: config_lib.Config, allowed_targets: tuple) -> model_lib.ModelSpec:
     """A run's spec: its `model` record (the pieces as fitted on its data), or for a run from before
     the record, its config's on its data's dimensions; pieces beyond this package's only if allowed."""
-    if "model" in results:
-        return model_lib.spec_from_record(results["model"], trusted=allowed_targets)
     data = results["data"]
+    if "model" in results:
+        spec = model_lib.spec_from_record(results["model"], trusted=allowed_targets)
+        for name in ("obs_dim", "input_dim", "dt"):
+            if data[name] != getattr(spec, name):
+                raise ValueError(f"its data record's {name}={data[name]!r} differs from its model record's "
+                                 f"{getattr(spec, name)!r}")
+        return spec
     return run_spec(cfg, obs_dim=data["obs_dim"], input_dim=data["input_dim"], dt=data["dt"], trusted=allowed_targets)
 
 

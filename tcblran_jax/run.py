@@ -55,7 +55,7 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
         return episodes_lib.file_dataset(
             d.path, key=key, n_train=s.n_train, snr_db=cfg.noise.snr_db,
             per_channel_scaling=d.per_channel_scaling, min_samples=max(cfg.model.k_m, cfg.model.k_tm) + 1,
-            split=split or d.split, eval_steps=d.eval_steps,
+            split=split or d.split, eval_steps=d.eval_steps, stop=cfg.train.early_stopping,
         )
     try:
         system = systems_lib.make_system(s.name, s.params, s._target_)
@@ -69,6 +69,7 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
             n_train=s.n_train, lift_dim=s.lift_dim, snr_db=cfg.noise.snr_db,
             per_channel_scaling=d.per_channel_scaling, num_eval=d.num_eval, eval_steps=d.eval_steps,
             eval_ics=d.eval_ics, split=split or d.split, train_trajectories=d.train_trajectories,
+            stop_trajectories=int(cfg.train.early_stopping),
         )
     except data_lib.DataError:
         raise
@@ -286,6 +287,9 @@ def scored(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train
     record = data_record(dataset) | ({} if digest is None else {"sha256": digest})
     results = {"config": config_lib.recorded(cfg), "fingerprint": fp, "data": record, "diverged": diverged,
                "model": model_lib.spec_record(spec)}
+    if state.best is not None:  # early stopping: the epochs trained when each seed's kept parameters were reached
+        results["early_stopping"] = {"epoch": [int(e) for e in state.best.epoch],
+                                     "validation_error": [float(e) for e in state.best.error]}
     if dataset.eval_y is None:
         log.info("the data file has no test arrays: no evaluation")
         return results

@@ -33,6 +33,15 @@ class Start(NamedTuple):
     fitted: Any = None
 
 
+class Best(NamedTuple):
+    """Early stopping's choice so far: the parameters of lowest validation error, that error, and
+    the epochs trained when they were reached (0: the initial parameters)."""
+
+    params: model_lib.Params
+    error: jax.Array  # float32
+    epoch: jax.Array  # int32
+
+
 class TrainState(NamedTuple):
     """One seed's training state (stacked along a leading seed axis for several)."""
 
@@ -41,6 +50,11 @@ class TrainState(NamedTuple):
     diverged: jax.Array  # bool: frozen at its last finite parameters
     diverged_epoch: jax.Array  # int32: the epoch it diverged in, -1 if it did not
     shuffle_key: jax.Array  # uint32 key data of the batch-order key
+    best: Best | None = None  # with early stopping only
+
+    def tree(self) -> dict:
+        """The state as a dict for a checkpoint, without the fields a run does not keep."""
+        return {k: v for k, v in self._asdict().items() if v is not None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +72,7 @@ class StepConfig:
     weight_decay: float
     grad_clip: float
     ema_decay: float = 0.0  # static: 0 keeps no parameter average at all
+    early_stopping: bool = False  # static: keep the parameters of lowest validation error (`Best`)
 
     def learning_rate(self, epoch: int) -> float:
         """The learning rate during `epoch` (host side, for the metrics)."""
@@ -137,9 +152,54 @@ def seed_keys(root_seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
 
 
 def model_params(state: TrainState) -> model_lib.Params:
-    """The parameters a run evaluates and saves: their moving average where one is kept, else the last step's."""
+    """The parameters a run evaluates and saves: early stopping's choice where it runs, else the
+    moving average where one is kept, else the last step's."""
+    return trained_params(state) if state.best is None else state.best.params
+
+
+def trained_params(state: TrainState) -> model_lib.Params:
+    """The parameters training has reached: their moving average where one is kept, else the last step's."""
     average = averaging.averaged(state.opt_state)
     return state.params if average is None else average
+
+
+def with_model_params(state: TrainState, params) -> TrainState:
+    """`state` whose `model_params` are `params` (an operator's refit after training)."""
+    if state.best is not None:
+        return state._replace(best=state.best._replace(params=params))
+    if averaging.averaged(state.opt_state) is not None:
+        return state._replace(opt_state=averaging.replace_average(state.opt_state, params))
+    return state._replace(params=params)
+
+
+def validation_error(cfg: StepConfig, params, stop: Windows):
+    """The `k_m`-step prediction error (`losses.forward_loss`) of `params` on held-out windows `stop`."""
+    spec, k_m = cfg.spec, cfg.weights.k_m
+    y, u, mask = stop
+    z = model_lib.latent_rollout(spec, params, model_lib.encode(spec, params, y[:, 0]), u[:, :k_m])
+    return losses_lib.forward_loss(model_lib.decode(spec, params, z), y, mask, k_m)
+
+
+def keep_best(state: TrainState, cfg: StepConfig, stop: Windows, epochs_done) -> tuple[TrainState, jax.Array]:
+    """`state` with its `best` replaced where the parameters trained so far have a lower (finite)
+    validation error; and that error."""
+    params = trained_params(state)
+    error = validation_error(cfg, params, stop)
+    better = jnp.isfinite(error) & (error < state.best.error) & ~state.diverged
+    pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+    best = Best(jax.tree.map(pick, params, state.best.params), pick(error, state.best.error),
+                pick(jnp.asarray(epochs_done, jnp.int32), state.best.epoch))
+    return state._replace(best=best), error
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def start_best(state: TrainState, stop: Windows, *, cfg: StepConfig) -> TrainState:
+    """Stacked states whose `best` is their initial parameters, with their validation error."""
+    def one(st):
+        params = trained_params(st)
+        return st._replace(best=Best(params, validation_error(cfg, params, stop), jnp.zeros((), jnp.int32)))
+
+    return jax.vmap(one)(state)
 
 
 def _all_finite(tree) -> jax.Array:
@@ -153,7 +213,8 @@ def train_step(state: TrainState, batch: Windows, epoch, *, cfg: StepConfig) -> 
         cfg.spec, state.params, batch, cfg.weights, tc_on
     )
     updates, opt_state = cfg.optimizer.update(grads, state.opt_state, state.params)
-    params = cfg.spec.operator.project(cfg.spec, optax.apply_updates(state.params, updates))
+    params = optax.apply_updates(state.params, updates)
+    params = cfg.spec.operator.project(cfg.spec, params, lambda ys: model_lib.encode(cfg.spec, params, ys), batch)
     ok = jnp.isfinite(loss) & _all_finite(params) & ~state.diverged
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
     newly_diverged = ~ok & ~state.diverged
@@ -163,13 +224,16 @@ def train_step(state: TrainState, batch: Windows, epoch, *, cfg: StepConfig) -> 
         diverged=state.diverged | newly_diverged,
         diverged_epoch=jnp.where(newly_diverged, epoch, state.diverged_epoch),
         shuffle_key=state.shuffle_key,
+        best=state.best,
     )
     metrics = {"loss": loss, **terms, "grad_norm": optax.global_norm(grads)}
     return state, metrics
 
 
-def run_epochs(state: TrainState, windows: Windows, first_epoch, *, cfg: StepConfig, num_epochs: int):
-    """`num_epochs` epochs for one seed from `first_epoch`; per-epoch mean metrics `(num_epochs,)`."""
+def run_epochs(state: TrainState, windows: Windows, first_epoch, *, cfg: StepConfig, num_epochs: int,
+               stop: Windows | None = None):
+    """`num_epochs` epochs for one seed from `first_epoch`; per-epoch mean metrics `(num_epochs,)`.
+    With the held-out windows `stop` (early stopping), each epoch ends with `keep_best`."""
     key = jax.random.wrap_key_data(state.shuffle_key)
     m = cfg.batch_size
 
@@ -181,13 +245,16 @@ def run_epochs(state: TrainState, windows: Windows, first_epoch, *, cfg: StepCon
             return train_step(state, batch, epoch, cfg=cfg)
 
         state, metrics = jax.lax.scan(block_body, state, order)
-        return state, jax.tree.map(jnp.mean, metrics)
+        metrics = jax.tree.map(jnp.mean, metrics)
+        if stop is not None:
+            state, metrics["loss/validation"] = keep_best(state, cfg, stop, epoch + 1)
+        return state, metrics
 
     epochs = first_epoch + jnp.arange(num_epochs, dtype=jnp.int32)
     return jax.lax.scan(epoch_body, state, epochs)
 
 
-def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs: int,
+def run_epochs_seeds(state, windows, first_epoch, stop=None, *, cfg: StepConfig, num_epochs: int,
                      mesh: Mesh | None = None, batching: str = "vmap"):
     """`run_epochs` over the leading seed axis of `state`; metrics `(S, num_epochs)`.
 
@@ -195,28 +262,31 @@ def run_epochs_seeds(state, windows, first_epoch, *, cfg: StepConfig, num_epochs
     local seeds are batched by `vmap`, or run one after another by `lax.map` (`batching="map"`).
     Both give every seed exactly its single-seed computation. Compiles once per `compile_key(cfg)`.
     """
-    return run_chunk(state, windows, first_epoch, hyperparameters(cfg), cfg=compile_key(cfg),
+    return run_chunk(state, windows, first_epoch, hyperparameters(cfg), stop, cfg=compile_key(cfg),
                      num_epochs=num_epochs, mesh=mesh, batching=batching)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "num_epochs", "mesh", "batching"), donate_argnums=0)
-def run_chunk(state, windows, first_epoch, hyper, *, cfg: StepConfig, num_epochs: int,
+def run_chunk(state, windows, first_epoch, hyper, stop=None, *, cfg: StepConfig, num_epochs: int,
               mesh: Mesh | None = None, batching: str = "vmap"):
-    """`run_epochs_seeds` as one jitted program: `cfg` static (a `compile_key`), `hyper` traced."""
+    """`run_epochs_seeds` as one jitted program: `cfg` static (a `compile_key`), `hyper` traced;
+    `stop` the held-out windows of early stopping (None: none)."""
 
-    def local(state, windows, first_epoch, hyper):
-        fn = functools.partial(run_epochs, cfg=with_hyperparameters(cfg, hyper), num_epochs=num_epochs)
+    def local(state, windows, first_epoch, hyper, *held):
+        fn = functools.partial(run_epochs, cfg=with_hyperparameters(cfg, hyper), num_epochs=num_epochs,
+                               stop=held[0] if held else None)
         if batching == "vmap":
             return jax.vmap(fn, in_axes=(0, None, None))(state, windows, first_epoch)
         if batching == "map":
             return jax.lax.map(lambda st: fn(st, windows, first_epoch), state)
         raise ValueError(f"batching={batching!r}; allowed: ['vmap', 'map']")
 
+    args = (state, windows, first_epoch, hyper) + (() if stop is None else (stop,))
     if mesh is None or mesh.size == 1:
-        return local(state, windows, first_epoch, hyper)
+        return local(*args)
     seeds, shared = PartitionSpec("seeds"), PartitionSpec()
-    return jax.shard_map(local, mesh=mesh, in_specs=(seeds, shared, shared, shared), out_specs=(seeds, seeds))(
-        state, windows, first_epoch, hyper)
+    return jax.shard_map(local, mesh=mesh, in_specs=(seeds,) + (shared,) * (len(args) - 1), out_specs=(seeds, seeds))(
+        *args)
 
 
 def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig, start: Start = Start()) -> TrainState:

@@ -101,18 +101,31 @@ def device_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows:
     return devices_lib.replicate(train_lib.windows_to_device(windows, horizon), plan.mesh)
 
 
-def fresh_state(cfg: config_lib.Config, step_cfg: train_lib.StepConfig,
-                init: train_lib.Start = train_lib.Start()) -> train_lib.TrainState:
-    """The stacked initial states of `train.seeds` seeds, as host arrays (`train.init_seeds`)."""
+def device_stop_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows | None:
+    """Early stopping's held-out windows, float32, replicated over the seed mesh (None without it)."""
+    if not plan.step_cfg.early_stopping:
+        return None
+    horizon = plan.step_cfg.weights.horizon
+    return devices_lib.replicate(train_lib.windows_to_device(windows_lib.held_out_windows(dataset, horizon), horizon),
+                                 plan.mesh)
+
+
+def fresh_state(cfg: config_lib.Config, step_cfg: train_lib.StepConfig, init: train_lib.Start = train_lib.Start(),
+                stop: windows_lib.Windows | None = None) -> train_lib.TrainState:
+    """The stacked initial states of `train.seeds` seeds, as host arrays (`train.init_seeds`);
+    with early stopping's windows `stop`, each with its initial parameters as the best so far."""
     init_keys, shuffle_keys = train_lib.seed_keys(cfg.train.seed, cfg.train.seeds)
-    return train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg, start=init)
+    state = train_lib.init_seeds(init_keys, shuffle_keys, cfg=step_cfg, start=init)
+    if stop is None:
+        return state
+    return jax.tree.map(np.asarray, train_lib.start_best(state, stop, cfg=train_lib.compile_key(step_cfg)))
 
 
 def restore_latest_readable(ckpts: ckpt_lib.Checkpoints, like: train_lib.TrainState, out_dir: str):
     """`(state, meta)` of the newest checkpoint that restores; a damaged one is set aside with a warning."""
     for epoch in sorted(ckpts.all_epochs(), reverse=True):
         try:
-            state, meta = ckpts.restore(epoch, like._asdict())
+            state, meta = ckpts.restore(epoch, like.tree())
             if int(meta["epoch"]) != epoch:
                 raise ValueError(f"its metadata says epoch {meta['epoch']}")
             return train_lib.TrainState(**state), meta
@@ -213,13 +226,13 @@ def checkpoint_due(epoch: int, total: int, run: config_lib.RunConfig, since_last
 
 
 def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock,
-                 init: train_lib.Start = train_lib.Start()):
+                 init: train_lib.Start = train_lib.Start(), stop: windows_lib.Windows | None = None):
     """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`: `(final state, checkpoints written)`.
 
     A SIGINT or SIGTERM lets the chunk in flight finish; its state is checkpointed (and on disk)
     before `Stopped` is raised, so `run.resume=true` continues exactly there. After the last
     epoch, and before its checkpoint, the operator's `finalize` runs on the training data
-    `init.data` (a least-squares refit).
+    `init.data` (a least-squares refit). `stop`: early stopping's held-out windows.
     """
     rows = read_metrics(metrics_path, start)
     lines = [json.dumps(row) for row in rows]  # each row serialized once: the file is rewritten per chunk
@@ -231,7 +244,7 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
     def save():
         with clock.phase("checkpoint"):
             meta = {"epoch": epoch, "fingerprint": plan.fingerprint, "config": plan.recorded_config}
-            ckpts.save(epoch, state._asdict(), meta | clock.trained(), params=train_lib.model_params(state))
+            ckpts.save(epoch, state.tree(), meta | clock.trained(), params=train_lib.model_params(state))
 
     try:
         with failures.deferred_stops() as stops:
@@ -239,11 +252,11 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
                 n = min(cfg.run.log_every, plan.epochs - epoch)
                 if n not in compiled:
                     with clock.phase("compile"):
-                        compiled[n] = train_lib.run_chunk.lower(state, windows, jnp.int32(epoch), hyper, cfg=key,
+                        compiled[n] = train_lib.run_chunk.lower(state, windows, jnp.int32(epoch), hyper, stop, cfg=key,
                                                                 num_epochs=n, mesh=plan.mesh,
                                                                 batching=plan.batching).compile()
                 with clock.phase("train"):
-                    state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper))
+                    state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper, stop))
                 chunk_s = clock.last
                 with clock.phase("metrics"):
                     host = {k: np.asarray(v) for k, v in metrics.items()}  # one transfer; no device op after it
@@ -254,8 +267,8 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
                         writer.write(new)
                 epoch += n
                 if epoch == plan.epochs and plan.step_cfg.spec.operator.refits:
-                    state = state._replace(params=train_lib.finalize_seeds(state.params, init.data,
-                                                                           spec=plan.step_cfg.spec))
+                    refit = train_lib.finalize_seeds(train_lib.model_params(state), init.data, spec=plan.step_cfg.spec)
+                    state = train_lib.with_model_params(state, refit)
                 if checkpoint_due(epoch, plan.epochs, cfg.run, time.perf_counter() - last_save):
                     save()
                     saves, last_save, saved_at = saves + 1, time.perf_counter(), epoch
@@ -287,16 +300,16 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_li
     clock.seconds.setdefault("train", 0.0)
     with clock.phase("trainer"):
         run_plan = plan(cfg, step_cfg, fingerprint)
-        windows = device_windows(dataset, run_plan)
+        windows, stop = device_windows(dataset, run_plan), device_stop_windows(dataset, run_plan)
         with clock.phase("init"):
-            state = fresh_state(cfg, step_cfg, init)
+            state = fresh_state(cfg, step_cfg, init, stop)
         with clock.phase("restore"):
             state, start, meta = resume(run_plan, ckpts, state, out_dir, is_this_run)
         if meta is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
             clock.add_trained(meta)
         state = devices_lib.shard_seeds(state, run_plan.mesh)
         state, saves = train_chunks(cfg, run_plan, state, windows, start, ckpts, os.path.join(out_dir, METRICS), clock,
-                                    init)
+                                    init, stop)
         host_state = jax.tree.map(np.asarray, state)
     info = {"devices": int(run_plan.mesh.size), "steps_per_epoch": step_cfg.num_blocks, "checkpoints": saves}
     return host_state, info | ({} if meta is None else {"resumed_at_epoch": start})

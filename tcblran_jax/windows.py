@@ -50,6 +50,12 @@ def dataset_windows(dataset: Dataset, horizon: int, batch_size: int) -> Windows:
     return Windows(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("y", "u", "mask")))
 
 
+def held_out_windows(dataset: Dataset, horizon: int) -> Windows:
+    """The scaled windows of every start index of the held-out trajectories (`dataset.stop_train`)."""
+    parts = [training_windows(dataset.scaler.scale(y), u, horizon) for y, u in dataset.stop_train]
+    return Windows(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("y", "u", "mask")))
+
+
 def block_starts(block: int, batch_size: int) -> np.ndarray:
     """Start indices of one contiguous batch."""
     return block * batch_size + np.arange(batch_size)

@@ -478,7 +478,8 @@ def test_28_06_a_run_folder_too_large_to_load_is_refused_before_its_checkpoint_i
                                                                                       monkeypatch):
     from tcblran_jax import loading
 
-    run = _copied_run(reference_run, tmp_path, lambda r: r["config"][section].update({key: value}))
+    where = (lambda r: r["model"]) if section == "model" else (lambda r: r["config"][section])  # the spec: its record
+    run = _copied_run(reference_run, tmp_path, lambda r: where(r).update({key: value}))
     monkeypatch.setattr(loading, "restore_params", _never("the checkpoint's restore"))
     with pytest.raises(DataError, match=needle) as err:
         loading.load_run(str(run))
@@ -550,8 +551,10 @@ def _scaler(key, value):
     (lambda r: r.update(diverged=[{"seed": 7, "epoch": 3}]), "does not name one of the seeds 0..1 once"),
     (lambda r: r.update(diverged=[{"seed": 1, "epoch": 3}, {"seed": 1, "epoch": 4}]), "seeds 0..1 once"),
     (lambda r: r.update(diverged=[{"seed": True, "epoch": 3}]), "does not name one of the seeds"),
-    (lambda r: r["data"].update(obs_dim="64"), "obs_dim='64' must be an int >= 1"),
-    (lambda r: r["data"].update(dt=0), "dt=0.0 must be > 0"),
+    (lambda r: r["model"].update(obs_dim="64"), "obs_dim='64' must be an int >= 1"),
+    (lambda r: r["model"].update(dt=0), "dt=0.0 must be > 0"),
+    (lambda r: r["data"].update(obs_dim="64"), "data record's obs_dim='64' differs from its model record's 64"),
+    (lambda r: r["model"]["lift"].update(_target_="builtins.print"), r"allow_target=\[builtins.print\]"),
 ])
 def test_28_08_and_09_values_read_from_a_run_folder_are_checked_in_one_line(reference_run, edit, needle, tmp_path):
     from tcblran_jax import loading

@@ -194,3 +194,28 @@ def test_the_least_squares_operator_trains_its_lift_through_the_fit_and_refits_o
                         np.concatenate([z[1:], np.zeros((design.shape[1], z.shape[1]))]), rcond=None)[0]
     predicted = z[:-1] @ params["A"].T + np.einsum("t,ij,tj->ti", u[:, 0], params["B"][0], z[:-1])
     np.testing.assert_allclose(predicted[:, 1:], (design @ w)[:, 1:], rtol=1e-3, atol=1e-3)
+
+
+def test_early_stopping_keeps_the_lowest_validation_error_never_worse_than_the_classical_start(tmp_path):
+    from tcblran_jax import trainer as trainer_lib
+    from tcblran_jax import train as train_lib
+
+    model = CLASSICAL | {"lift": CLASSICAL["lift"] | {"learned": True}, "hidden": 16}
+    cfg = config_lib.to_config(TINY | {"model": model, "train": TINY["train"] | {"early_stopping": True, "lr": 0.05}})
+    results = run_lib.train_and_evaluate(cfg, str(tmp_path))
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    per_epoch = np.array([row["loss/validation"] for row in rows])  # (epochs, seeds)
+    dataset = run_lib.build_dataset(cfg)
+    spec, start = run_lib.fitted_model(cfg, dataset)
+    step = run_lib.step_config(cfg, dataset, spec)
+    plan = trainer_lib.plan(cfg, step, "")
+    initial = trainer_lib.fresh_state(cfg, step, start, trainer_lib.device_stop_windows(dataset, plan)).best.error
+    kept, epochs = (np.asarray(results["early_stopping"][k]) for k in ("validation_error", "epoch"))
+    candidates = np.concatenate([initial[None], per_epoch])  # epoch 0 is the classical start
+    np.testing.assert_allclose(kept, candidates.min(axis=0), rtol=1e-6)
+    np.testing.assert_array_equal(epochs, candidates.argmin(axis=0))
+    assert np.all(kept <= initial)
+    loaded = loading.load_run(str(tmp_path))  # the run keeps, saves and scores the chosen parameters
+    first = jax.tree.map(lambda a: a[0], loaded.params)
+    stop = jax.tree.map(jnp.asarray, trainer_lib.device_stop_windows(dataset, plan))
+    np.testing.assert_allclose(float(train_lib.validation_error(step, first, stop)), kept[0], rtol=1e-5)

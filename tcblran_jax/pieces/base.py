@@ -112,9 +112,10 @@ class Operator:
     `init` gives them before training (from the lift's fit and, where training data is given, the
     initial latents `encoded`); `for_batch(spec, params, encode, batch)` the parameters a
     training batch's rollout uses (the default: `params` as they are; a least-squares operator
-    refits A and B on the batch's latents); `project(spec, params)` keeps structural constraints
-    after every update (a constant coordinate's row); `finalize` runs once after training (a refit
-    on all the training data). Prediction always uses the stored `params["A"], params["B"]`.
+    refits A and B on the batch's latents); `project(spec, params, encode, batch)` runs after every
+    update (it keeps a constant coordinate's row; a least-squares operator stores the batch's fit);
+    `finalize` runs once after training (a refit on all the training data). Prediction always uses
+    the stored `params["A"], params["B"]`.
     """
 
     solves = False  # True where it solves linear systems (LAPACK): training then runs on one host device
@@ -130,7 +131,8 @@ class Operator:
     def for_batch(self, spec, params: Params, encode, batch) -> Params:
         return params
 
-    def project(self, spec, params: Params) -> Params:
+    def project(self, spec, params: Params, encode, batch) -> Params:
+        """The parameters after an optimiser update on `batch` (`encode(y)` the updated lift)."""
         return params
 
     def finalize(self, spec, params: Params, encoded) -> Params:

@@ -78,7 +78,7 @@ class FreeOperator(Operator):
             a, b = a.at[-learned:, -learned:].set(a_l), b.at[:, -learned:, -learned:].set(b_l)
         return keep_constant(spec, {"A": a.astype(jnp.float32), "B": b.astype(jnp.float32)})
 
-    def project(self, spec, params):
+    def project(self, spec, params, encode, batch):
         return keep_constant(spec, params)
 
 
@@ -144,8 +144,10 @@ class LeastSquaresOperator(Operator):
         fitted = self.fit(spec, flat(z[:, :-1]), flat(u), flat(z[:, 1:]), weights)
         return params | fitted
 
-    def project(self, spec, params):
-        return keep_constant(spec, params)
+    def project(self, spec, params, encode, batch):
+        """The batch's fit under the updated lift, stored (no gradient flows here), so that the
+        parameters predict at every step, as a validation score reads them."""
+        return jax.lax.stop_gradient(self.for_batch(spec, params, encode, batch))
 
     def finalize(self, spec, params, encoded):
         return params | self.fit_encoded(spec, encoded) if self.refit else params

@@ -11,6 +11,7 @@ Everything resumes: trained runs and finished studies are reused. `control.*` va
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
 import dataclasses
+import os
 import subprocess
 import sys
 import time
@@ -24,7 +25,8 @@ from tcblran_jax.cli import check_choices, invocation, one_line_config_errors, r
 from tcblran_studies import control_grid
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 
-_CHOICES = {"systems": SYSTEMS, "noises": NOISES, "regimes": control_grid.REGIMES, "tasks": control_grid.TASKS}
+_CHOICES = {"systems": SYSTEMS, "noises": NOISES, "regimes": control_grid.REGIMES, "tasks": control_grid.TASKS,
+            "models": MODELS}
 
 
 @dataclasses.dataclass
@@ -34,6 +36,8 @@ class ControlGridConfig:
     noises: list[str] = dataclasses.field(default_factory=lambda: list(NOISES))
     regimes: list[str] = dataclasses.field(default_factory=lambda: list(control_grid.REGIMES))
     tasks: list[str] = dataclasses.field(default_factory=lambda: list(control_grid.TASKS))
+    models: list[str] = dataclasses.field(default_factory=lambda: list(MODELS))  # conf/model options to train
+    variants: list[str] = dataclasses.field(default_factory=list)  # conf/experiment variants, each on model=tcblran
     train: bool = True  # false: study only the runs that are already trained
     train_overrides: list[str] = dataclasses.field(default_factory=list)  # for experiments.reproduce
     control: ControlSettings = dataclasses.field(default_factory=ControlSettings)
@@ -49,19 +53,25 @@ def settings_maker(control: ControlSettings):
 
 
 def train(cfg, regime: str) -> None:
-    """Train (or resume) the regime's runs with `experiments.reproduce`."""
-    extra = [] if regime == "paper" else [f"+experiment={regime}"]
-    rc = subprocess.call([sys.executable, "-m", "experiments.reproduce", f"hydra.sweep.dir={cfg.out}/{regime}/runs",
-                          f"system={','.join(cfg.systems)}", f"noise={','.join(cfg.noises)}",
-                          f"model={','.join(MODELS)}", *extra, *cfg.train_overrides])
-    if rc != 0:
-        print(f"error: training the {regime} regime failed with exit status {rc}", file=sys.stderr)
-        sys.exit(rc)
+    """Train (or resume) the regime's runs with `experiments.reproduce`: one sweep of the models, and
+    one per variant (on `model=tcblran`; its file names the controller with `model.name`)."""
+    regime_experiments = [] if regime == "paper" else [regime]
+    sweeps = [([f"model={','.join(cfg.models)}"], regime_experiments)] if cfg.models else []
+    sweeps += [(["model=tcblran"], [*regime_experiments, variant]) for variant in cfg.variants]
+    for models, named in sweeps:
+        extra = [f"+experiment=[{','.join(named)}]"] if named else []
+        rc = subprocess.call([sys.executable, "-m", "experiments.reproduce", f"hydra.sweep.dir={cfg.out}/{regime}/runs",
+                              f"system={','.join(cfg.systems)}", f"noise={','.join(cfg.noises)}",
+                              *models, *extra, *cfg.train_overrides])
+        if rc != 0:
+            print(f"error: training the {regime} regime failed with exit status {rc}", file=sys.stderr)
+            sys.exit(rc)
 
 
 def run(cfg) -> str:
     """The command: train what is missing, study every run, write the summary; its Markdown."""
-    check_choices(cfg, _CHOICES)
+    variants = sorted(f[: -len(".yaml")] for f in os.listdir(os.path.join(experiments.CONF_DIR, "experiment")))
+    check_choices(cfg, _CHOICES | {"variants": variants}, may_be_empty=("models", "variants"))
     make_setting = settings_maker(OmegaConf.to_object(cfg.control))
     make_setting(control_grid.TASKS[0], 1.0)  # bad control values are refused before any training
     command = invocation("experiments.control_grid")

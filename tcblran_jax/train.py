@@ -108,13 +108,13 @@ class StepConfig:
 
 def has_constants(spec: model_lib.ModelSpec) -> bool:
     """Whether a piece of `spec` holds constants the optimiser must leave alone (a fixed dictionary)."""
-    return spec.lift.has_constants or spec.readout.has_constants
+    return spec.lift.has_constants or spec.readout.has_constants or spec.operator.has_constants
 
 
 def frozen_leaves(spec: model_lib.ModelSpec, params):
     """True for each leaf of `params` that is a constant of its piece."""
     return {"encoder": spec.lift.frozen(params["encoder"]), "decoder": spec.readout.frozen(params["decoder"]),
-            "A": False, "B": False}
+            **spec.operator.frozen(params)}
 
 
 # The numbers a compiled chunk takes as arguments rather than constants, so that grid settings

@@ -59,7 +59,7 @@ def _score(errors: np.ndarray) -> dict:
 def ablate_run(run_dir: str, allowed_targets=()) -> dict:
     """Validation scores of every option for one run, the chosen option, and its test score."""
     results = read_results(run_dir)
-    model = from_run(run_dir, results)
+    model = from_run(run_dir, results, allowed_targets)
     spec, params = model.spec, model.params
     diverged = diverged_seeds(results)
     validation = run_lib.rebuild_dataset(results, "validation", allowed_targets)

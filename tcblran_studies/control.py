@@ -69,7 +69,7 @@ def problem(run_dir: str, setting: Setting, allowed_targets=()) -> Problem:
         raise ConfigError(f"run_dir={run_dir!r} trained on a data file: control needs the true system as the plant")
     dataset = run_lib.rebuild_dataset(results, str(setting.split), allowed_targets=allowed_targets)
     system = systems_lib.make_system(cfg.system.name, cfg.system.params, cfg.system._target_)
-    model = from_run(run_dir, results)
+    model = from_run(run_dir, results, allowed_targets)
     if model.input_dim != system.input_dim:
         raise ConfigError(f"the model of {run_dir!r} has {model.input_dim} inputs, the plant {system.name!r} "
                           f"{system.input_dim}")

@@ -23,7 +23,7 @@ from tcblran_studies.tables import fmt, markdown_table
 REGIMES = ("paper", "control_data")  # `control_data` is conf/experiment/control_data.yaml
 TASKS = ("track", "regulate")
 DATA_SECTIONS = ("system", "noise", "data")  # the recorded config's sections that make the training data
-CONTROLLERS = ("oracle", "edmdc", "bilinear_edmd", *MODELS, "tcblran_plus_median")
+ANCHORS = ("oracle", "edmdc", "bilinear_edmd")  # the upper bound and the classical MPCs, before the learned ones
 
 
 def run_dirs(out: str, regime: str, systems, noises) -> list[str]:
@@ -84,14 +84,23 @@ def _order(key: str):
     return index(REGIMES, regime), index(TASKS, task), index(SYSTEMS, system), index(NOISES, noise)
 
 
+def controllers(rows: dict) -> list[str]:
+    """The table's columns: the anchors, then every learned controller found (the paper's models in
+    their order, the others by name)."""
+    found = {name for row in rows.values() for name in row["methods"]} - {"none", *ANCHORS}
+    known = [m for name in MODELS for m in (name, f"{name}_median", f"{name}_mean") if m in found]
+    return [*ANCHORS, *known, *sorted(found - set(known))]
+
+
 def summary_table(rows: dict) -> str:
     """Median error relative to no control per setting and controller (1: no better than nothing)."""
-    header = ["regime", "task", "system", "noise", "no-control error", *CONTROLLERS]
+    columns = controllers(rows)
+    header = ["regime", "task", "system", "noise", "no-control error", *columns]
     lines = []
     for key in sorted(rows, key=_order):
         regime, system, noise, task = key.split("/")
         methods = rows[key]["methods"]
-        cells = [methods[c]["relative_to_none"]["median"] if c in methods else None for c in CONTROLLERS]
+        cells = [methods[c]["relative_to_none"]["median"] if c in methods else None for c in columns]
         lines.append([regime, task, system, noise, methods["none"]["error"]["median"], *cells])
     return markdown_table(header, lines)
 

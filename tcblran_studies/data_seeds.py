@@ -52,7 +52,7 @@ def collect(grid_dirs) -> dict:
 def validation_scores(run_dir: str, allowed_targets=()) -> dict:
     """Validation medians of the paper rollout per seed (`none`) and of the seed-median ensemble."""
     results = read_results(run_dir)
-    model = from_run(run_dir, results)
+    model = from_run(run_dir, results, allowed_targets)
     spec, params = model.spec, model.params
     diverged = ablation.diverged_seeds(results)
     val = run_lib.rebuild_dataset(results, "validation", allowed_targets)

@@ -21,6 +21,14 @@ EXPERIMENTS = {  # conf/experiment/NAME.yaml -> (field, value) it sets
     "traj2": ("data.train_trajectories", 2),
     "traj4": ("data.train_trajectories", 4),
     "control_data": ("system.u_max", 1.0),  # and system.n_train=256
+    "classical_ft": ("model.operator", {"_target_": "tcblran_jax.pieces.FreeOperator", "start": "classical"}),
+    "classical_b": ("model.operator", {"_target_": "tcblran_jax.pieces.FreeOperator", "start": "classical",
+                                        "learn": "input"}),
+    "classical_xcorr": ("model.terms", {"input_correlation": {"_target_": "tcblran_jax.pieces.InputCorrelation",
+                                                              "weight": 1.0}}),
+    "classical_lstsq": ("model.operator", {"_target_": "tcblran_jax.pieces.LeastSquaresOperator", "ridge": 1e-4,
+                                           "form": "bilinear", "refit": True}),
+    "tcblran_h20": ("model.k_m", 20),
 }
 PLUS_OPTIONS = ("name", "gamma_stab", "stab_radius", "ensemble")  # what tcblran_plus adds to tcblran
 
@@ -100,12 +108,14 @@ def test_the_debug_config_is_small_and_takes_further_overrides(compose):
 def test_the_beyond_steps_name_existing_experiments():
     from experiments import beyond
 
+    from tcblran_studies import control_selection
     from tcblran_studies.control_grid import REGIMES
     from tcblran_studies.protocol import CANDIDATES
 
     named = {a.split("=", 1)[1] for step in beyond.commands() for a in step if a.startswith("+experiment=")}
     protocol = {a.split("=", 1)[1] for c in CANDIDATES.values() for a in c if a.startswith("+experiment=")}
-    assert named | (set(REGIMES) - {"paper"}) | protocol == _group("experiment")  # the control grid's, the protocol's
+    studied = named | (set(REGIMES) - {"paper"}) | protocol | set(control_selection.CANDIDATES)
+    assert studied == _group("experiment")  # the control grid's, the protocol's, the control selection's
 
 
 def _launcher(overrides):

@@ -138,6 +138,14 @@ class Operator:
     def finalize(self, spec, params: Params, encoded) -> Params:
         return params
 
+    def frozen(self, params: Params):
+        """`{"A": bool, "B": bool}`: True where the optimiser leaves the operator alone."""
+        return {"A": False, "B": False}
+
+    @property
+    def has_constants(self) -> bool:
+        return any(self.frozen(None).values())
+
 
 @dataclasses.dataclass(frozen=True)
 class Term:

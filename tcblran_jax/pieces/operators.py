@@ -48,13 +48,21 @@ def keep_constant(spec, params):
 
 @dataclasses.dataclass(frozen=True)
 class FreeOperator(Operator):
-    """Learned `A~, B~_i`; `start`: "random" (the paper's init) or "classical" (see the module)."""
+    """Learned `A~, B~_i`; `start`: "random" (the paper's init) or "classical" (see the module);
+    `learn`: "all", or "input" to hold `A~` at its start and learn only the input's `B~_i` (the
+    part the study found poorly identified: the unforced motion is what the data shows best)."""
 
     start: str = "random"
+    learn: str = "all"
 
     def __post_init__(self):
         if self.start not in ("random", "classical"):
             raise ValueError(f"start={self.start!r}; allowed: ['random', 'classical']")
+        if self.learn not in ("all", "input"):
+            raise ValueError(f"learn={self.learn!r}; allowed: ['all', 'input']")
+
+    def for_batch(self, spec, params, encode, batch):
+        return params if self.learn == "all" else params | {"A": jax.lax.stop_gradient(params["A"])}
 
     def check(self, spec):
         if self.start == "classical" and not (spec.lift.constant_index == 0 and getattr(spec.lift, "rank", 0)
@@ -80,6 +88,9 @@ class FreeOperator(Operator):
 
     def project(self, spec, params, encode, batch):
         return keep_constant(spec, params)
+
+    def frozen(self, params):
+        return {"A": self.learn == "input", "B": False}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,6 +13,15 @@ class EvalICs(enum.StrEnum):
     window_tail = "window_tail"
 
 
+class Signal(enum.StrEnum):
+    """The training inputs' waveform (`systems.random_control`): the paper's uniform levels, a random
+    binary sequence of +-u_max, or a random-phase multisine."""
+
+    uniform = "uniform"
+    prbs = "prbs"
+    multisine = "multisine"
+
+
 class Split(enum.StrEnum):
     test = "test"
     validation = "validation"

@@ -16,7 +16,7 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 
 from tcblran_jax import limits, pieces
-from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Split
+from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Signal, Split
 from tcblran_jax.losses import LossWeights
 from tcblran_jax.model import Discretization, ModelSpec
 from tcblran_jax.peers import PEERS
@@ -40,7 +40,8 @@ class SystemConfig:
     num_samples: int = 2200
     x0: list[float] = field(default_factory=lambda: [0.8, 0.0])
     u_max: float = 0.15
-    hold: int = 1
+    hold: int = 1  # intervals each input level is held, every input's (the test references' too)
+    signal: Signal = Signal.uniform  # the training inputs' waveform: uniform (the paper), prbs or multisine
     n_train: Optional[int] = 32  # from_file: None uses the whole file
     lift_dim: int = 64
 

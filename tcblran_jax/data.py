@@ -139,6 +139,7 @@ def simulated_dataset(
     split: str = "test",
     train_trajectories: int = 1,
     stop_trajectories: int = 0,
+    signal: str = "uniform",
 ) -> Dataset:
     """Simulate, lift, add noise, scale on the fit window, and build the evaluation set
     (docs/method.md §3-5).
@@ -146,7 +147,10 @@ def simulated_dataset(
     `train_trajectories > 1` adds trajectories of `n_train` samples (see `extra_trajectories`); the
     first trajectory and the evaluation sets are unchanged. `stop_trajectories` more, drawn alike
     with their own key, are held out for early stopping (`stop_train`). `split` and `eval_ics`
-    choose the evaluation initial conditions (see `evaluation_set`).
+    choose the evaluation initial conditions (see `evaluation_set`). `signal` is the training
+    inputs' waveform (`systems.random_control`); another than the paper's uniform one trains on its
+    own trajectory from `x0`, so that the dataset trajectory, and the test set from its tail, are
+    the same whatever the training excitation.
     """
     if not 2 <= n_train <= num_samples:
         raise DataError(f"n_train={n_train} must lie in [2, num_samples={num_samples}]")
@@ -156,17 +160,24 @@ def simulated_dataset(
     u = np.asarray(inputs(k_u, num_samples - 1), np.float64)
     x = systems_lib.simulate(system, np.asarray(x0, np.float64), u, dt)
     y_clean = x @ q.T
-    y_train, u_train = add_noise(k_noise, y_clean, snr_db)[:n_train], u[: n_train - 1]
     variance = 0.0 if snr_db is None else noise_variance(y_clean, snr_db)
+    if signal == "uniform":
+        y_train, u_train = add_noise(k_noise, y_clean, snr_db)[:n_train], u[: n_train - 1]
+    else:
+        u_train = np.asarray(inputs(jax.random.fold_in(k_u, 1), n_train - 1, signal=signal), np.float64)
+        y_train = systems_lib.simulate(system, np.asarray(x0, np.float64), u_train, dt) @ q.T
+        y_train = y_train + gaussian_noise(k_noise, y_train.shape, variance)
+    train_inputs = functools.partial(inputs, signal=signal)
     extra = extra_trajectories(system, jax.random.fold_in(key, 7), x[:n_train], q, count=train_trajectories - 1,
-                               dt=dt, inputs=inputs, variance=variance)
+                               dt=dt, inputs=train_inputs, variance=variance)
     stop = extra_trajectories(system, jax.random.fold_in(key, 13), x[:n_train], q, count=stop_trajectories,
-                              dt=dt, inputs=inputs, variance=variance)
+                              dt=dt, inputs=train_inputs, variance=variance)
     source, k_eval = split_source(system, split, x, k_eval, k_val, dt=dt, inputs=inputs)
     eval_x, eval_u = evaluation_set(system, source, k_eval, num_eval=num_eval, n_train=n_train, eval_ics=eval_ics,
                                     eval_steps=eval_steps, dt=dt, inputs=inputs)
     info = {"system": system.name, "noise_variance": variance, "snr_db": snr_db, "split": split,
-            "train_trajectories": train_trajectories} | ({"stop_trajectories": stop_trajectories} if stop else {})
+            "train_trajectories": train_trajectories} | ({"stop_trajectories": stop_trajectories} if stop else {}) \
+        | ({"signal": signal} if signal != "uniform" else {})
     scaler = Scaler.fit(np.concatenate([y_train, *(y for y, _ in extra)]), per_channel_scaling)
     return Dataset(y_train=y_train, u_train=u_train, scaler=scaler, state_basis=q, dt=dt, eval_y=eval_x @ q.T,
                    eval_u=eval_u, info=info, extra_train=extra, stop_train=stop)

@@ -69,7 +69,7 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
             n_train=s.n_train, lift_dim=s.lift_dim, snr_db=cfg.noise.snr_db,
             per_channel_scaling=d.per_channel_scaling, num_eval=d.num_eval, eval_steps=d.eval_steps,
             eval_ics=d.eval_ics, split=split or d.split, train_trajectories=d.train_trajectories,
-            stop_trajectories=int(cfg.train.early_stopping),
+            stop_trajectories=int(cfg.train.early_stopping), signal=str(s.signal),
         )
     except data_lib.DataError:
         raise

@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from tcblran_jax.choices import Signal
+
 Array = jax.Array
 
 
@@ -135,13 +137,38 @@ def make_system(name: str, params: Mapping[str, Any] | None = None, target: str 
         raise ValueError(f"bad parameters for system {name!r}: {err}") from None
 
 
-def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, hold: int = 1) -> Array:
-    """Piecewise-constant input `(num_steps, input_dim)`, uniform in [-u_max, u_max], held `hold` intervals."""
+SIGNALS = tuple(Signal)
+MULTISINE_COMPONENTS = 8  # sinusoids per input channel
+
+
+def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, hold: int = 1,
+                   signal: str = "uniform") -> Array:
+    """Piecewise-constant input `(num_steps, input_dim)` in [-u_max, u_max], each level held `hold`
+    intervals: `uniform` levels (the paper's), `prbs` levels of +-u_max (a random binary sequence,
+    Ljung 1999 section 13.3), or a `multisine`, the sum of `MULTISINE_COMPONENTS` sinusoids with
+    random phases at frequencies spread geometrically from one period over the signal to the
+    fastest its hold allows (Pintelon and Schoukens 2012), scaled to a peak of u_max."""
     if hold < 1:
         raise ValueError(f"hold must be >= 1, got {hold}")
+    if signal not in SIGNALS:
+        raise ValueError(f"signal={signal!r}; allowed: {list(SIGNALS)}")
     num_levels = -(-num_steps // hold)
-    levels = jax.random.uniform(key, (num_levels, input_dim), minval=-u_max, maxval=u_max)
+    if signal == "uniform":
+        levels = jax.random.uniform(key, (num_levels, input_dim), minval=-u_max, maxval=u_max)
+    elif signal == "prbs":
+        levels = u_max * jnp.where(jax.random.bernoulli(key, shape=(num_levels, input_dim)), 1.0, -1.0)
+    else:
+        levels = u_max * _multisine(key, num_levels, input_dim)
     return jnp.repeat(levels, hold, axis=0)[:num_steps]
+
+
+def _multisine(key: Array, num_levels: int, input_dim: int) -> Array:
+    """`(num_levels, input_dim)` random-phase multisines sampled once per level, peak 1."""
+    cycles = jnp.geomspace(1.0, max(num_levels / 2.0, 1.0), MULTISINE_COMPONENTS)  # over the whole signal
+    phases = jax.random.uniform(key, (MULTISINE_COMPONENTS, input_dim), maxval=2 * jnp.pi)
+    t = jnp.arange(num_levels) / num_levels
+    wave = jnp.sum(jnp.sin(2 * jnp.pi * cycles[None, :, None] * t[:, None, None] + phases[None]), axis=1)
+    return wave / jnp.max(jnp.abs(wave), axis=0, keepdims=True)
 
 
 def interval_step(system: ControlAffineSystem, x: Array, u_k: Array, dt: float, *, rtol: float, atol: float) -> Array:

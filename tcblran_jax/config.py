@@ -111,6 +111,7 @@ class TrainConfig:
     grad_clip: float = 0.05
     ema_decay: float = 0.0  # evaluate a moving average of the parameters with this decay per step (0: off, the paper)
     early_stopping: bool = False  # keep the epoch of lowest validation error on held-out trajectories (docs/method.md)
+    optimizer: dict[str, Any] = field(default_factory=lambda: _piece("optimizer"))  # tcblran_jax.pieces.optimizers
 
 
 @dataclasses.dataclass

@@ -118,9 +118,13 @@ def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset,
     where = "the data" if len(set(lengths)) == 1 else "the shortest training episode"
     config_lib.check_window(cfg, n_train, f"the {n_train} training samples of {where}")
     blocks = sum(windows_lib.num_blocks(y.shape[0], cfg.train.batch_size) for y, _ in dataset.train_trajectories)
+    try:
+        method = pieces.build(cfg.train.optimizer, pieces.Optimizer, "train.optimizer", trusted=True)
+    except pieces.PieceError as err:
+        raise config_lib.ConfigError(str(err)) from None
     return config_lib.same_named(train_lib.StepConfig, cfg.train, spec=spec or model_spec(cfg, dataset),
                        weights=loss_weights(cfg, dataset), num_blocks=blocks, tc_start_epoch=cfg.model.tc_start_epoch,
-                       decay_epochs=tuple(cfg.train.decay_epochs))
+                       decay_epochs=tuple(cfg.train.decay_epochs), method=method)
 
 
 def data_digest(cfg: config_lib.Config) -> str | None:

@@ -73,6 +73,7 @@ class StepConfig:
     grad_clip: float
     ema_decay: float = 0.0  # static: 0 keeps no parameter average at all
     early_stopping: bool = False  # static: keep the parameters of lowest validation error (`Best`)
+    method: pieces.Optimizer = pieces.DEFAULTS["optimizer"]  # `train.optimizer`
 
     def learning_rate(self, epoch: int) -> float:
         """The learning rate during `epoch` (host side, for the metrics)."""
@@ -80,8 +81,8 @@ class StepConfig:
 
     @property
     def optimizer(self) -> optax.GradientTransformation:
-        """Global-norm clipping, then AdamW under the piecewise-constant schedule (in steps), then
-        the parameters' moving average where `ema_decay > 0`.
+        """Global-norm clipping, then the optimiser (`method`: the paper's AdamW) under the
+        piecewise-constant schedule (in steps), then the parameters' moving average where `ema_decay > 0`.
 
         The learning rate, decay factor, weight decay and clip norm may be traced values (see
         `hyperparameters`); the decay steps are static.
@@ -100,8 +101,8 @@ class StepConfig:
         frozen = [optax.masked(optax.set_to_zero(), lambda p: frozen_leaves(self.spec, p))] if has_constants(self.spec) else []
         return optax.chain(
             optax.clip_by_global_norm(self.grad_clip),
-            optax.adamw(schedule, weight_decay=self.weight_decay),
-            *frozen,  # after AdamW: its weight decay moves no constant either
+            self.method.transform(self, schedule),
+            *frozen,  # after the optimiser: its weight decay moves no constant either
             *average,
         )
 

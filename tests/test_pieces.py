@@ -9,6 +9,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from tcblran_jax import config as config_lib
@@ -219,3 +220,20 @@ def test_early_stopping_keeps_the_lowest_validation_error_never_worse_than_the_c
     first = jax.tree.map(lambda a: a[0], loaded.params)
     stop = jax.tree.map(jnp.asarray, trainer_lib.device_stop_windows(dataset, plan))
     np.testing.assert_allclose(float(train_lib.validation_error(step, first, stop)), kept[0], rtol=1e-5)
+
+
+def test_an_optax_optimiser_by_name_is_the_one_the_step_uses(dataset):
+    cfg = config_lib.to_config(TINY | {"train": TINY["train"] | {"grad_clip": 1e9, "decay_epochs": [], "optimizer": {
+        "_target_": "tcblran_jax.pieces.Optax", "name": "sgd", "options": {"momentum": 0.9}}}})
+    step = run_lib.step_config(cfg, dataset)
+    assert step.method == pieces.Optax(name="sgd", options=(("momentum", 0.9),))
+    grads = {"w": jnp.array([1.0, -2.0])}
+    reference = optax.sgd(0.01, momentum=0.9)
+    ours, theirs = step.optimizer.init(grads), reference.init(grads)
+    for _ in range(3):
+        mine, ours = step.optimizer.update(grads, ours, grads)
+        expected, theirs = reference.update(grads, theirs, grads)
+        np.testing.assert_allclose(mine["w"], expected["w"], rtol=1e-6)
+    with pytest.raises(ConfigError, match="name='nope' is not an optax optimiser"):
+        run_lib.step_config(config_lib.to_config(TINY | {"train": {"optimizer": {
+            "_target_": "tcblran_jax.pieces.Optax", "name": "nope"}}}), dataset)

@@ -1,12 +1,13 @@
 """The model's pluggable pieces (docs/extending.md): what the latent contains (a `Lift`), how it is
-read out (a `Readout`), how its operators `A~, B~_i` are obtained (an `Operator`), and extra loss
-terms (a `Term`).
+read out (a `Readout`), how its operators `A~, B~_i` are obtained (an `Operator`), extra loss
+terms (a `Term`), and how training turns gradients into updates (an `Optimizer`).
 
 A piece is a frozen dataclass, so it is hashable and lives in the static `ModelSpec` (a jit
 static); its methods are pure functions of the spec, its own parameters and arrays, so a model
 built from pieces jits, vmaps over seeds and checkpoints like the paper's. A config names a piece
-with Hydra's `_target_` (`model.lift`, `model.readout`, `model.operator`, `model.terms.NAME`);
-the paper's BLRAN / tcBLRAN are the defaults (`MLPLift`, `MLPReadout`, `FreeOperator`, no terms).
+with Hydra's `_target_` (`model.lift`, `model.readout`, `model.operator`, `model.terms.NAME`,
+`train.optimizer`); the paper's BLRAN / tcBLRAN are the defaults (`MLPLift`, `MLPReadout`,
+`FreeOperator`, no terms, `AdamW`).
 
 A recorded config (a run folder, an export) is untrusted: only the pieces of this package are
 built from it, unless the caller trusts a target by name (`allow_target=[...]`).
@@ -20,18 +21,20 @@ from typing import Any, Mapping
 from tcblran_jax.pieces.base import Encoded, FitData, Lift, Operator, Readout, Term
 from tcblran_jax.pieces.lifts import DictionaryLift, MLPLift
 from tcblran_jax.pieces.operators import FreeOperator, LeastSquaresOperator
+from tcblran_jax.pieces.optimizers import AdamW, Optax, Optimizer
 from tcblran_jax.pieces.readouts import LinearReadout, MLPReadout
 from tcblran_jax.pieces.terms import InputCorrelation
 
-_PIECES = (MLPLift, DictionaryLift, MLPReadout, LinearReadout, FreeOperator, LeastSquaresOperator, InputCorrelation)
+_PIECES = (MLPLift, DictionaryLift, MLPReadout, LinearReadout, FreeOperator, LeastSquaresOperator, InputCorrelation,
+           AdamW, Optax)
 PUBLIC = {cls: f"{__name__}.{cls.__qualname__}" for cls in _PIECES}  # how a record names a built-in piece
 BUILT_IN = {**{name: cls for cls, name in PUBLIC.items()},
             **{f"{cls.__module__}.{cls.__qualname__}": cls for cls in _PIECES}}  # the names a config may give them
-DEFAULTS = {"lift": MLPLift(), "readout": MLPReadout(), "operator": FreeOperator()}
+DEFAULTS = {"lift": MLPLift(), "readout": MLPReadout(), "operator": FreeOperator(), "optimizer": AdamW()}
 
-__all__ = ["BUILT_IN", "DEFAULTS", "DictionaryLift", "Encoded", "FitData", "FreeOperator", "InputCorrelation",
-           "LeastSquaresOperator", "Lift", "LinearReadout", "MLPLift", "MLPReadout", "Operator", "PieceError", "Readout",
-           "Term", "build", "record"]
+__all__ = ["BUILT_IN", "DEFAULTS", "AdamW", "DictionaryLift", "Encoded", "FitData", "FreeOperator", "InputCorrelation",
+           "LeastSquaresOperator", "Lift", "LinearReadout", "MLPLift", "MLPReadout", "Operator", "Optax", "Optimizer",
+           "PieceError", "Readout", "Term", "build", "record"]
 
 
 class PieceError(ValueError):

@@ -13,10 +13,10 @@ from tcblran_jax.losses import LossWeights, consistency_loss, forward_loss, iden
 from tcblran_jax.model import ModelSpec, decode, encode, init_params, latent_rollout, latent_step, rollout, step_matrix
 from tcblran_jax.systems import SYSTEMS, ControlAffineSystem, make_system, random_control, simulate
 from tcblran_jax import control
-from tcblran_jax.control import MPC, Plant, closed_loop, plan
+from tcblran_jax.control import MPC, Controller, FunctionPlant, Plant, closed_loop, plan
 
 __all__ = [
-    "MPC", "Plant", "closed_loop", "control", "plan",
+    "MPC", "Controller", "FunctionPlant", "Plant", "closed_loop", "control", "plan",
     "Config", "ConfigError", "ControlAffineSystem", "DataError", "Dataset", "LearnedModel", "LossWeights",
     "ModelSpec", "SYSTEMS", "Scaler", "consistency_loss", "decode", "encode", "export_jax", "export_npz",
     "file_dataset", "forward_loss", "identity_loss", "init_params", "latent_rollout", "latent_step", "load_model",

@@ -66,7 +66,8 @@ def problem(run_dir: str, setting: Setting, allowed_targets=()) -> Problem:
     results = read_results(run_dir)
     cfg = run_lib.recorded_config(results, allowed_targets)
     if cfg.system.name == "from_file" and cfg.system._target_ is None:
-        raise ConfigError(f"run_dir={run_dir!r} trained on a data file: control needs the true system as the plant")
+        raise ConfigError(f"run_dir={run_dir!r} trained on a data file: this study needs the true system as the plant; "
+                          "control your own plant from Python with tj.Controller (docs/control.md, 'Your own plant')")
     dataset = run_lib.rebuild_dataset(results, str(setting.split), allowed_targets=allowed_targets)
     system = systems_lib.make_system(cfg.system.name, cfg.system.params, cfg.system._target_)
     model = from_run(run_dir, results, allowed_targets)

@@ -19,8 +19,10 @@ import numpy as np
 from tcblran_jax import limits
 from tcblran_jax import systems as systems_lib
 from tcblran_jax.config import ConfigError
-from tcblran_jax.control.mpc import MPC, plan
+from tcblran_jax.control.controller import FunctionPlant, function_loop
+from tcblran_jax.control.mpc import MPC
 from tcblran_jax.control.predictors import Predictor
+from tcblran_jax.control.step import initial_memory, mpc_step
 from tcblran_jax.data import DataError
 
 
@@ -45,8 +47,19 @@ class ClosedLoop(NamedTuple):
     iterations: np.ndarray
 
 
-def closed_loop(mpc: MPC, predictor: Predictor, plant: Plant, x0, reference, *, seed: int = 0) -> ClosedLoop:
-    """Run MPC from each initial state `x0 (N, d)` along `reference (N, K+1, d)` for K steps."""
+def closed_loop(mpc: MPC, predictor: Predictor, plant, x0, reference, *, seed: int = 0) -> ClosedLoop:
+    """Run MPC from each initial state `x0 (N, d)` along `reference (N, K+1, d)` for K steps.
+
+    `plant`: a `Plant` (a `ControlAffineSystem`, simulated with diffrax inside one jitted program),
+    or a plant of your own, a function `x_next = f(x, u)` over one interval (or a `FunctionPlant`,
+    to say how it is measured), run one Python step at a time with a `Controller`.
+    """
+    if not isinstance(plant, Plant):
+        plant = plant if isinstance(plant, FunctionPlant) else FunctionPlant(plant)
+        if not callable(plant.step):
+            raise ConfigError(f"plant: {plant.step!r} is neither a Plant nor a function x_next = f(x, u)")
+        x0, reference = check_references(np.asarray(x0).shape[-1], x0, reference)
+        return ClosedLoop(*function_loop(mpc, predictor, plant, x0, reference))
     x0, reference = check_loop(predictor, plant, x0, reference)
     check_loop_memory(mpc, predictor, x0.shape[0], reference.shape[1] - 1, plant.system.state_dim)
     keys = jax.random.split(jax.random.key(seed), x0.shape[0])
@@ -82,45 +95,18 @@ def _one_loop(mpc, system, dt, rtol, atol, predictor, basis, noise_std, x0, ref,
     padded = jnp.concatenate([ref, jnp.repeat(ref[-1:], H, axis=0)])  # past the end: not scored
 
     def control_step(carry, k):
-        x, u_prev, warm, estimate = carry
+        x, memory = carry
         noise = noise_std * jax.random.normal(jax.random.fold_in(key, k), (basis.shape[0],), jnp.float64)
         y = x @ basis.T + noise
         target = jax.lax.dynamic_slice_in_dim(padded, k + 1, H)
         scored = (k + 1 + jnp.arange(H) <= num_steps).astype(jnp.float64)  # the horizon shrinks at the end
-        if mpc.disturbance_gain:
-            estimate = estimate.update(mpc.disturbance_gain, y @ basis, k > 0)
-            target = target - estimate.disturbance[None]  # the same as adding it to every predicted state
-        u_plan, iterations = plan(mpc, predictor, y, target, u_prev, warm, scored)
-        if mpc.disturbance_gain:
-            estimate = estimate.predict(predictor, y, u_plan[:1])
+        u_plan, iterations, memory = mpc_step(mpc, predictor, y, y @ basis, target, scored, memory, k == 0)
         x_next = systems_lib.interval_step(system, x, u_plan[0], dt, rtol=rtol, atol=atol)
-        warm_next = jnp.concatenate([u_plan[1:], u_plan[-1:]])  # the shifted plan
-        return (x_next, u_plan[0], warm_next, estimate), (x_next, u_plan[0], iterations)
+        return (x_next, memory), (x_next, u_plan[0], iterations)
 
-    d = x0.shape[0]
-    start = (x0, jnp.zeros((m,), jnp.float64), jnp.zeros((H, m), jnp.float64),
-             Disturbance(jnp.zeros((d,), jnp.float64), jnp.zeros((d,), jnp.float64)))
+    start = (x0, initial_memory(H, m, x0.shape[0]))
     _, (xs, us, iterations) = jax.lax.scan(control_step, start, jnp.arange(num_steps))
     return jnp.concatenate([x0[None], xs]), us, iterations
-
-
-class Disturbance(NamedTuple):
-    """Offset-free MPC's estimate (the constant output disturbance of Muske and Badgwell, 2002):
-    `disturbance (d,)` is added to every predicted state; `predicted (d,)` is the state the last
-    plan predicted for now, disturbance included."""
-
-    disturbance: jax.Array
-    predicted: jax.Array
-
-    def update(self, gain: float, measured, has_prediction) -> "Disturbance":
-        """Move the disturbance by `gain` times the one-step prediction error (none at the first step)."""
-        error = jnp.where(has_prediction, measured - self.predicted, 0.0)
-        return self._replace(disturbance=self.disturbance + gain * error)
-
-    def predict(self, predictor: Predictor, y, u_first) -> "Disturbance":
-        """The next state predicted under the input about to be applied."""
-        nxt = predictor.states(y, u_first)[1].astype(self.disturbance.dtype)
-        return self._replace(predicted=nxt + self.disturbance)
 
 
 def check_loop(predictor: Predictor, plant: Plant, x0, reference):
@@ -131,6 +117,15 @@ def check_loop(predictor: Predictor, plant: Plant, x0, reference):
         raise ConfigError(f"the model has {predictor.input_dim} inputs, the plant {plant.system.name!r} has {m}")
     if np.shape(plant.state_basis)[1:] != (d,):
         raise ConfigError(f"state_basis: shape {np.shape(plant.state_basis)}, expected (n, {d})")
+    x0, reference = check_references(d, x0, reference)
+    if not (np.isfinite(plant.noise_std) and plant.noise_std >= 0):
+        raise ConfigError(f"noise_std={plant.noise_std!r} must be finite and >= 0")
+    return x0, reference
+
+
+def check_references(d: int, x0, reference):
+    """Initial states `(N, d)` and references `(N, K+1, d)`, K >= 1, finite (one-line errors)."""
+    x0, reference = np.asarray(x0, np.float64), np.asarray(reference, np.float64)
     if x0.ndim != 2 or x0.shape[1] != d:
         raise DataError(f"x0: shape {x0.shape}, expected (N, {d})")
     if reference.ndim != 3 or reference.shape[0] != x0.shape[0] or reference.shape[2] != d:
@@ -140,8 +135,6 @@ def check_loop(predictor: Predictor, plant: Plant, x0, reference):
     for name, a in (("x0", x0), ("reference", reference)):
         if not np.all(np.isfinite(a)):
             raise DataError(f"{name} is not finite")
-    if not (np.isfinite(plant.noise_std) and plant.noise_std >= 0):
-        raise ConfigError(f"noise_std={plant.noise_std!r} must be finite and >= 0")
     return x0, reference
 
 

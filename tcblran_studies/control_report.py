@@ -1,8 +1,10 @@
-"""The control study's files: `control.json`, `control.md` and its figure (closed-loop trajectories
-against the reference, error vs time, the errors relative to no control over initial states and seeds)."""
+"""The control study's files: `control.json` (the scores), `control.md`, `error_vs_time.npz` (each
+controller's median error per step) and its figure (closed-loop trajectories against the reference,
+error vs time, the errors relative to no control over initial states and seeds)."""
 
 from __future__ import annotations
 
+import io
 import os
 
 import numpy as np
@@ -15,6 +17,7 @@ from tcblran_studies.tables import fmt, markdown_table
 RESULTS = "control.json"
 TABLE = "control.md"
 FIGURE = "closed_loop"
+SERIES = "error_vs_time.npz"  # each controller's median error per control step, beside the JSON (not committed)
 
 
 def method_rows(results: dict) -> list[list]:
@@ -53,8 +56,14 @@ def write_study(out_dir: str, results: dict, trajectories: dict, reference: np.n
     figure = [str(p) for p in closed_loop_figure(results, trajectories, reference, os.path.join(out_dir, FIGURE))]
     text = table(results)
     ckpt_lib.write_atomic(os.path.join(out_dir, TABLE), text)
-    ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)  # last: its presence marks the study done
-    return [os.path.join(out_dir, RESULTS), os.path.join(out_dir, TABLE), *figure], text
+    series = {name: np.asarray(m["error_vs_time_median"], np.float64) for name, m in results["methods"].items()}
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **series)
+    ckpt_lib.write_bytes_atomic(os.path.join(out_dir, SERIES), buffer.getvalue())
+    scores = results | {"methods": {name: {k: v for k, v in m.items() if k != "error_vs_time_median"}
+                                    for name, m in results["methods"].items()}}
+    ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), scores)  # last: its presence marks the study done
+    return [os.path.join(out_dir, RESULTS), os.path.join(out_dir, TABLE), os.path.join(out_dir, SERIES), *figure], text
 
 
 def closed_loop_figure(results: dict, trajectories: dict, reference: np.ndarray, stem: str):

@@ -1,10 +1,11 @@
 """A finished run's model for another program:
 
     python -m experiments.export run_dir=DIR format=npz        # DIR/model.npz, read by NumPy alone
-    python -m experiments.export run_dir=DIR format=jax num_steps=100   # DIR/model.jax (jax.export)
+    python -m experiments.export run_dir=DIR format=jax                 # DIR/model.jax (jax.export)
 
 `format=npz` holds the weights, `A`, `B`, the scaler and a JSON spec; `format=jax` a serialized
-predict function, raw `y0 (N, n)` and `u (N, num_steps, m)` (float32) to `(S, N, num_steps+1, n)`,
+predict function, raw `y0 (N, n)` and `u (N, K, m)` (float32, any N and K unless `batch` or
+`num_steps` fixes them) to `(S, N, K+1, n)` for the platforms given (`platforms=[cpu,cuda]`),
 that a process with only `jax` installed calls (shapes in the `.json` beside it). Another
 `output=PATH` than the default lies in no run folder; an existing file, the default's too, is
 replaced only with `overwrite=true`.
@@ -38,8 +39,9 @@ class ExportConfig:
     format: Format = Format.npz
     output: Optional[str] = None  # default: run_dir/model.npz or run_dir/model.jax (elsewhere: in no run folder)
     overwrite: bool = False  # replace an existing output
-    num_steps: int = 250  # format=jax: the prediction horizon K the function is traced for
+    num_steps: Optional[int] = None  # format=jax: a fixed prediction horizon K (default: any K, at call time)
     batch: Optional[int] = None  # format=jax: a fixed N (default: any N)
+    platforms: Optional[list[str]] = None  # format=jax: where it may run, e.g. [cpu,cuda] (default: this backend)
     debug: bool = False
 
 
@@ -69,7 +71,8 @@ def write(cfg) -> str:
     if cfg.format == Format.npz:
         export.export_npz(model, output)
     else:
-        export.export_jax(model, output, num_steps=cfg.num_steps, batch=cfg.batch)
+        export.export_jax(model, output, num_steps=cfg.num_steps, batch=cfg.batch,
+                          platforms=None if cfg.platforms is None else list(cfg.platforms))
     return output
 
 

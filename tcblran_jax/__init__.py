@@ -1,5 +1,12 @@
 """tcblran-jax: temporally-consistent bilinearly recurrent autoencoders for control systems."""
 
+from importlib import metadata as _metadata
+
+try:
+    __version__ = _metadata.version("tcblran-jax")
+except _metadata.PackageNotFoundError:  # imported from a source tree that was never installed
+    __version__ = "0+unknown"
+
 from tcblran_jax.config import Config, ConfigError
 from tcblran_jax.data import DataError, Dataset, Scaler, simulated_dataset
 from tcblran_jax.episodes import file_dataset

@@ -6,7 +6,7 @@ divergence flags and a JSON `spec` saying how to run them (readable by NumPy alo
 a process with only `jax` installed calls:
 
     exported = jax.export.deserialize(bytearray(open(path, "rb").read()))
-    y = exported.call(y0, u)  # float32 y0 (N, n), u (N, K, m) -> (S, N, K+1, n)
+    y = exported.call(y0, u)  # float32 y0 (N, n), u (N, K, m) -> (S, N, K+1, n), any N and K
 """
 
 from __future__ import annotations
@@ -39,18 +39,20 @@ def _dims(shape) -> list:
     return [str(d) if jax.export.is_symbolic_dim(d) else int(d) for d in shape]
 
 
-def export_jax(model: LearnedModel, path: str, *, num_steps: int, batch: int | None = None,
+def export_jax(model: LearnedModel, path: str, *, num_steps: int | None = None, batch: int | None = None,
                platforms=None) -> jax.export.Exported:
-    """Serialize `model.predict` for float32 `y0 (N, n)`, `u (N, num_steps, m)` to `path`, with the
-    weights as constants; N is symbolic unless `batch` fixes it. `platforms` (default: this
-    backend) as in `jax.export.export`. Shapes and dtypes go to the sidecar `path + ".json"`."""
-    if not isinstance(num_steps, int) or num_steps < 1:
-        raise ConfigError(f"num_steps={num_steps!r} must be a positive integer")
-    if batch is not None and (not isinstance(batch, int) or batch < 1):
-        raise ConfigError(f"batch={batch!r} must be a positive integer or None (symbolic)")
-    (n_batch,) = jax.export.symbolic_shape("N") if batch is None else (batch,)
+    """Serialize `model.predict` for float32 `y0 (N, n)`, `u (N, K, m)` to `path`, with the weights
+    as constants. N and K are symbolic, chosen at call time, unless `batch` or `num_steps` fixes
+    them. `platforms` (default: this backend; e.g. `["cpu", "cuda"]`) as in `jax.export.export`.
+    Shapes and dtypes go to the sidecar `path + ".json"`."""
+    for name, value in (("num_steps", num_steps), ("batch", batch)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ConfigError(f"{name}={value!r} must be a positive integer or None (symbolic: any, at call time)")
+    n_symbolic, k_symbolic = jax.export.symbolic_shape("N, K")
+    n_batch = n_symbolic if batch is None else batch
+    steps = k_symbolic if num_steps is None else num_steps
     y0 = jax.ShapeDtypeStruct((n_batch, model.obs_dim), jnp.float32)
-    u = jax.ShapeDtypeStruct((n_batch, num_steps, model.input_dim), jnp.float32)
+    u = jax.ShapeDtypeStruct((n_batch, steps, model.input_dim), jnp.float32)
     exported = jax.export.export(jax.jit(model.predict), platforms=platforms)(y0, u)
     ckpt_lib.write_bytes_atomic(path, exported.serialize())
     out = exported.out_avals[0]

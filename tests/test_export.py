@@ -155,6 +155,28 @@ def test_a_fixed_batch_export(model, inputs, tmp_path):
         exported.call(inputs[0][:2], inputs[1][:2])
 
 
+def test_the_default_export_takes_any_horizon_at_call_time_and_names_its_platforms(model, inputs, tmp_path):
+    y0, u = inputs
+    path = str(tmp_path / "predict.jax")
+    export.export_jax(model, path, platforms=["cpu", "cuda"])
+    side = json.loads((tmp_path / "predict.jax.json").read_text())
+    assert side["inputs"]["u"] == ["N", "K", 2] and side["platforms"] == ["cpu", "cuda"]
+    with open(path, "rb") as f:
+        exported = jax.export.deserialize(bytearray(f.read()))
+    for steps in (3, u.shape[1]):  # the horizon is the caller's
+        _close(exported.call(y0, u[:, :steps]), model.predict(y0, u[:, :steps]))
+
+
+def test_the_package_says_its_version_and_ships_its_types():
+    import importlib.metadata
+    import pathlib
+
+    import tcblran_jax
+
+    assert tcblran_jax.__version__ == importlib.metadata.version("tcblran-jax")
+    assert (pathlib.Path(tcblran_jax.__file__).parent / "py.typed").is_file()
+
+
 @pytest.mark.parametrize("kwargs", [{"num_steps": 0}, {"num_steps": 2.5}, {"num_steps": 5, "batch": 0}])
 def test_export_jax_refuses_bad_shapes(model, tmp_path, kwargs):
     with pytest.raises(ConfigError) as err:

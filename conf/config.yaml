@@ -27,6 +27,8 @@ hydra:
   output_subdir: null
   job:
     chdir: false
+  help:
+    header: ${tcblran_usage:${hydra.job.name}}  # the command's console script, module and docstring
   job_logging:
     loggers:
       jax._src.xla_bridge:  # "Unable to initialize backend 'tpu'" on every start

@@ -39,3 +39,9 @@ if "JAX_COMPILATION_CACHE_DIR" not in _os.environ:
     _cache = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
     _os.environ["JAX_COMPILATION_CACHE_DIR"] = _os.path.join(_cache, "tcblran_jax", "xla")
 _os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+from omegaconf import OmegaConf as _OmegaConf  # noqa: E402
+
+from tcblran_jax.cli import usage as _usage  # noqa: E402  (after the flags: JAX reads them when it starts)
+
+_OmegaConf.register_new_resolver("tcblran_usage", _usage, replace=True)  # --help's header (conf/tools/tool.yaml)

@@ -11,6 +11,7 @@ in no run folder, and an existing one is replaced only with `overwrite=true`.
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
 import dataclasses
+import logging
 
 import hydra
 from hydra.core.config_store import ConfigStore
@@ -45,7 +46,9 @@ def arguments(cfg) -> dict:
 @hydra.main(config_path=experiments.TOOLS_DIR, config_name="predict", version_base="1.3")
 @refuse_bad_input
 def main(cfg) -> None:
-    inference.run(arguments(cfg))
+    args = arguments(cfg)
+    inference.run(args)
+    logging.getLogger("tcblran_jax").info("wrote %s", args["output"])
 
 
 if __name__ == "__main__":

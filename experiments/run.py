@@ -1,15 +1,24 @@
-"""Train and evaluate one configuration into one folder: `python -m experiments.run system=vdp noise=20db`.
+"""Train and evaluate one configuration into one folder:
 
-This file is intentionally kept short: all logic lives in `tcblran_jax.run`. Hydra writes nothing
-into the folder before the run owns it (conf/config.yaml: no `hydra.output_subdir`, a job log opened
-at its first line); the run writes Hydra's record `.hydra/` itself once the folder is its own, so a
-refused process changes nothing there.
+    python -m experiments.run system=vdp noise=20db model=blran     # one column of the paper's Table I
+    python -m experiments.run +debug=small train.epochs=10            # a quick look
+    python -m experiments.run hydra.run.dir=RUN run.resume=true       # continue an interrupted run
+    python -m experiments.run system=from_file data.path=EPISODES.npz # your own data
+
+Writes results.json, metrics.jsonl, checkpoints/, config.yaml, the error_vs_time figure and Hydra's
+.hydra/ into the folder (default outputs/SYSTEM_NOISE_MODEL/TIME); docs/usage.md has every option.
 """
+
+# Kept short: all logic lives in `tcblran_jax.run`. Hydra writes nothing into the folder before the
+# run owns it (conf/config.yaml: no `hydra.output_subdir`, a job log opened at its first line); the
+# run writes Hydra's record `.hydra/` itself once the folder is its own, so a refused process
+# changes nothing there.
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
 
 import copy
 import dataclasses
+import logging
 import os
 
 import hydra
@@ -58,6 +67,7 @@ def task(cfg) -> None:
     own = (f"{FIGURE}.png", f"{FIGURE}.pdf", RECORD, *job_log(out_dir))
     run_lib.train_and_evaluate(typed, out_dir, figures=error_vs_time, started=experiments.STARTED, own=own,
                                on_claim=lambda folder: write_record(record, folder))
+    logging.getLogger("tcblran_jax").info("wrote %s", out_dir)
 
 
 def hydra_record(task_cfg) -> dict[str, str]:

@@ -43,6 +43,22 @@ def invocation(module: str) -> str:
     return shlex.join(["python", "-m", module, *sys.argv[1:]])
 
 
+def usage(job_name: str) -> str:
+    """`--help`'s header for the command `experiments.JOB_NAME`: its console script and module, then
+    its own docstring (what it does and its arguments)."""
+    import importlib.metadata
+
+    module = f"experiments.{job_name}"
+    scripts = [e.name for e in importlib.metadata.entry_points(group="console_scripts")
+               if e.value.split(":")[0] == module]
+    main = sys.modules.get("__main__")
+    if module not in sys.modules and getattr(getattr(main, "__spec__", None), "name", None) == module:
+        sys.modules[module] = main  # python -m runs the command as __main__; a console script imports it
+    doc = getattr(sys.modules.get(module), "__doc__", None) or ""
+    names = f"{scripts[0]} (python -m {module})" if scripts else f"python -m {module}"
+    return f"{names} [key=value ...]\n\n{doc.strip()}\n\nEvery key is in the config below, with its default.\n"
+
+
 def _debugging() -> bool:
     return bool(os.environ.get("TCBLRAN_DEBUG")) or bool({"run.debug=true", "debug=true"} & set(sys.argv))
 

@@ -25,9 +25,18 @@ def run_dir(tmp_path_factory):
                                          ("experiments.benchmark", "torch_python"),
                                          ("experiments.control", "allow_target")])
 def test_help_names_the_command_and_its_keys(module, key):
+    import ast
+    import importlib.util
+
     proc = cli(module, "--help", timeout=120)
-    assert proc.returncode == 0 and proc.stdout.startswith(f"python -m {module} [key=value ...]")
-    assert f"\n{key}:" in proc.stdout
+    script = {"experiments.beyond": None, "experiments.benchmark": None}.get(module, "tcblran-" + module.split(".")[1]
+                                                                         .replace("_", "-"))
+    names = f"{script} (python -m {module})" if script else f"python -m {module}"
+    assert proc.returncode == 0 and proc.stdout.startswith(f"{names} [key=value ...]"), proc.stdout[:200]
+    with open(importlib.util.find_spec(module).origin) as f:  # its docstring, without importing it
+        usage = ast.get_docstring(ast.parse(f.read())).splitlines()[0]
+    assert f"\n{key}:" in proc.stdout and usage in proc.stdout  # the command's own usage text
+    assert "== Configuration groups ==" not in proc.stdout  # no group but their own (control names its in its text)
 
 
 def test_export_npz_from_the_command_line_is_the_loaded_model(run_dir, tmp_path):

@@ -10,7 +10,6 @@ hydra:
       jax._src.xla_bridge:
         level: WARNING
   help:
-    header: |
-      python -m experiments.${hydra.job.name} [key=value ...]
-      Every key is in the config below, with its default. What the command does and what each key
-      means: python -c "import experiments.${hydra.job.name} as m; print(m.__doc__)"
+    header: ${tcblran_usage:${hydra.job.name}}  # the command's console script, module and docstring
+    # the commands here use no config group (but control, whose header names its own): none listed
+    template: "${hydra.help.header}\n== Config ==\nOverride anything in the config (foo.bar=value)\n\n$CONFIG\n${hydra.help.footer}"

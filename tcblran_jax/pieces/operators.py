@@ -50,16 +50,21 @@ def keep_constant(spec, params):
 class FreeOperator(Operator):
     """Learned `A~, B~_i`; `start`: "random" (the paper's init) or "classical" (see the module);
     `learn`: "all", or "input" to hold `A~` at its start and learn only the input's `B~_i` (the
-    part the study found poorly identified: the unforced motion is what the data shows best)."""
+    part the study found poorly identified: the unforced motion is what the data shows best);
+    `form`: "bilinear", or "linear" to let the input act through the constant coordinate only
+    (EDMDc's form: the MPC's plan is then the exact solution of a QP)."""
 
     start: str = "random"
     learn: str = "all"
+    form: str = "bilinear"
 
     def __post_init__(self):
         if self.start not in ("random", "classical"):
             raise ValueError(f"start={self.start!r}; allowed: ['random', 'classical']")
         if self.learn not in ("all", "input"):
             raise ValueError(f"learn={self.learn!r}; allowed: ['all', 'input']")
+        if self.form not in FORMS:
+            raise ValueError(f"form={self.form!r}; allowed: {list(FORMS)}")
 
     def for_batch(self, spec, params, encode, batch):
         return params if self.learn == "all" else params | {"A": jax.lax.stop_gradient(params["A"])}
@@ -69,11 +74,14 @@ class FreeOperator(Operator):
                                               and spec.discretization == "euler"):
             raise ValueError("FreeOperator(start=classical) starts from a classical dictionary's operators: it needs a "
                              "DictionaryLift with the constant and state coordinates, and model.discretization=euler")
+        if self.form == "linear" and spec.lift.constant_index is None:
+            raise ValueError("FreeOperator(form=linear) lets the input act through the constant coordinate: it needs a "
+                             "lift with one (DictionaryLift)")
 
     def init(self, spec, key_a, key_b, fitted, encoded):
         if self.start == "random":
             a, b = paper_init(spec, key_a, key_b, spec.latent_size)
-            return keep_constant(spec, {"A": a, "B": b})
+            return self.project(spec, {"A": a, "B": b}, None, None)
         size, learned = spec.latent_size, spec.latent_size - spec.lift.dictionary_size()
         a = jnp.zeros((size, size))
         b = jnp.zeros((spec.input_dim, size, size))
@@ -84,13 +92,21 @@ class FreeOperator(Operator):
         if learned:
             a_l, b_l = paper_init(spec, key_a, key_b, learned)
             a, b = a.at[-learned:, -learned:].set(a_l), b.at[:, -learned:, -learned:].set(b_l)
-        return keep_constant(spec, {"A": a.astype(jnp.float32), "B": b.astype(jnp.float32)})
+        return self.project(spec, {"A": a.astype(jnp.float32), "B": b.astype(jnp.float32)}, None, None)
 
     def project(self, spec, params, encode, batch):
-        return keep_constant(spec, params)
+        return keep_constant(spec, linear_input(spec, params) if self.form == "linear" else params)
 
     def frozen(self, params):
         return {"A": self.learn == "input", "B": False}
+
+
+def linear_input(spec, params):
+    """`params` with `B~_i` zero but for the constant's column: the input enters linearly,
+    `u_i B~_i z = u_i B~_i[:, c]`, EDMDc's form."""
+    c = spec.lift.constant_index
+    keep = jnp.zeros(params["B"].shape[-1], params["B"].dtype).at[c].set(1.0)
+    return params | {"B": params["B"] * keep}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """One receding-horizon MPC solve: the input plan over the horizon that minimises tracking error in
 the original state coordinates plus input effort and input-rate terms, inside the box |u_i| <= u_max.
 
-Two solvers (docs/control.md compares them):
+Two solvers (docs/control_study.md §1 compares them):
 - `sqp` (default): Gauss-Newton on the predictor, each step a box-constrained QP solved by qpax's
   interior point and polished on its active set; the bound holds exactly (the step is clipped to
   the box) and a step that does not lower the cost is refused. For a predictor linear in the
@@ -42,7 +42,7 @@ class MPC:
     tracking_weight: float = 1.0
     effort_weight: float = 1e-4
     rate_weight: float = 1e-4
-    iterations: int = 1  # Gauss-Newton (sqp) or Levenberg-Marquardt (lm) steps per interval (docs/control.md, §6)
+    iterations: int = 1  # Gauss-Newton (sqp) or Levenberg-Marquardt (lm) steps per interval (docs/control_study.md §3)
     solver: Solver = Solver.sqp
     qp_iterations: int = 30  # interior-point iterations per QP (sqp)
     disturbance_gain: float = 0.0  # offset-free MPC: weight of each one-step prediction error (0: off)

@@ -74,7 +74,7 @@ def _learned_jacobian(static, p, y, u):
     """`_learned_states` and its Jacobian, chained by hand: forward mode through the latent
     recurrence (H m tangents of an N_l-vector), reverse mode through the decoder at each predicted
     latent state (d cotangents). `jax.jacfwd` of the whole would push all H m tangents through the
-    decoder, several times the work (docs/control.md §6)."""
+    decoder, several times the work (docs/control_study.md §3)."""
     spec, head_spec, _ = static
     z0 = model_lib.encode(spec, p["net"], _scaled(p, y))
     rollout = lambda v: model_lib.latent_rollout(spec, p["net"], z0, v)  # noqa: E731

@@ -29,6 +29,9 @@ hydra:
     chdir: false
   help:
     header: ${tcblran_usage:${hydra.job.name}}  # the command's console script, module and docstring
+  callbacks:
+    jobs:  # a multirun (-m) ends with a table of its jobs
+      _target_: tcblran_studies.jobs.JobTable
   job_logging:
     loggers:
       jax._src.xla_bridge:  # "Unable to initialize backend 'tpu'" on every start

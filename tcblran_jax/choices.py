@@ -49,3 +49,10 @@ class Logger(enum.StrEnum):
     csv = "csv"
     tensorboard = "tensorboard"
     wandb = "wandb"
+
+
+class WandbMode(enum.StrEnum):
+    """How a W&B logger runs: offline (the default: files to `wandb sync` later) or online."""
+
+    offline = "offline"
+    online = "online"

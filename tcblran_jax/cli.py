@@ -63,13 +63,21 @@ def _debugging() -> bool:
     return bool(os.environ.get("TCBLRAN_DEBUG")) or bool({"run.debug=true", "debug=true"} & set(sys.argv))
 
 
+LAUNCHER_EXTRAS = {"submitit": "slurm", "ray": "ray"}  # a launcher plugin's config -> the extra that installs it
+
+
 def hydra_error_line(err: BaseException) -> str:
     """A Hydra or OmegaConf error (a bad override, a value of the wrong type, an unknown group
-    option) on one line: its message, then the first line of what caused it."""
+    option) on one line: its message, then the first line of what caused it; a launcher whose
+    plugin is not installed says which extra installs it."""
     message = str(err).split("Config search path:")[0]  # where Hydra looked: noise to a user
     cause = err.__cause__
     detail = str(cause).strip().splitlines()[0] if cause is not None and str(cause).strip() else ""
-    return one_line(message) + (f": {detail}" if detail else "")
+    line = one_line(message) + (f": {detail}" if detail else "")
+    for plugin, extra in LAUNCHER_EXTRAS.items():
+        if f"hydra/launcher/{plugin}" in line:
+            return f"{line} (this launcher's plugin is not installed: pip install 'tcblran-jax[{extra}]')"
+    return line
 
 
 def one_line_config_errors(main):

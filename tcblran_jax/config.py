@@ -16,7 +16,7 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 
 from tcblran_jax import limits, pieces
-from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Signal, Split
+from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Signal, Split, WandbMode
 from tcblran_jax.losses import LossWeights
 from tcblran_jax.model import Discretization, ModelSpec
 from tcblran_jax.peers import PEERS
@@ -120,6 +120,7 @@ class RunConfig:
 
     resume: bool = False  # continue from the folder's checkpoints
     overwrite: bool = False  # replace what an earlier run left in the folder (a finished run too)
+    extend: bool = False  # continue a finished (or cut) run of this config trained shorter (train.epochs/steps)
     debug: bool = False  # tracebacks instead of one-line errors
     log_every: int = 50  # epochs per compiled chunk, metrics line and log line
     checkpoint_every: int = 100  # epochs between checkpoints (the last epoch always gets one)
@@ -127,6 +128,7 @@ class RunConfig:
     devices: Optional[int] = None  # None: every local device that divides the seed count
     batching: Optional[Batching] = None  # None: devices.default_batching
     loggers: list[Logger] = field(default_factory=lambda: [Logger.jsonl])  # e.g. +logger=tensorboard
+    wandb_mode: WandbMode = WandbMode.offline  # +logger=wandb: offline (wandb sync later) or online
 
 
 @dataclasses.dataclass
@@ -287,7 +289,7 @@ def _validate_run(r: RunConfig) -> None:
     _need(r.log_every >= 1, f"run.log_every={r.log_every} must be >= 1")
     _need(r.checkpoint_every >= 1, f"run.checkpoint_every={r.checkpoint_every} must be >= 1")
     _need(r.checkpoint_min_s >= 0, f"run.checkpoint_min_s={r.checkpoint_min_s} must be >= 0")
-    _need(not (r.resume and r.overwrite), "run.resume=true and run.overwrite=true exclude each other")
+    _need(not ((r.resume or r.extend) and r.overwrite), "run.resume/run.extend and run.overwrite=true exclude each other")
     _need(r.devices is None or r.devices >= 1, f"run.devices={r.devices} must be >= 1 or null")
 
 

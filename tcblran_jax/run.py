@@ -161,6 +161,31 @@ def same_run(cfg: config_lib.Config, digest: str | None, record: dict) -> bool:
         return False
 
 
+LENGTH = ("epochs", "steps")  # the train fields `run.extend` may lengthen
+
+
+def continues(cfg: config_lib.Config, digest: str | None, record: dict) -> bool:
+    """Whether a run's `record` is `cfg`'s but trained shorter (`run.extend`): its recorded config
+    (hashing to its fingerprint on the same data) differs from `cfg`'s only in `train.epochs` or
+    `train.steps`, each at most `cfg`'s."""
+    old = record.get("config")
+    if not isinstance(old, dict) or _hash(old, digest) != record.get("fingerprint"):
+        return False
+    try:
+        before, now = config_lib.recorded(config_lib.from_record(old)), config_lib.recorded(cfg)
+    except (config_lib.ConfigError, ValueError, TypeError):
+        return False
+    lengths = [(before["train"].pop(k), now["train"].pop(k)) for k in LENGTH]
+    shorter = all(a == b or (a is not None and b is not None and a <= b) for a, b in lengths)
+    return before == now and shorter
+
+
+def accepts(cfg: config_lib.Config, digest: str | None):
+    """The test of whether a run or checkpoint `record` is one this run continues: `cfg`'s own
+    (`same_run`), or with `run.extend` a shorter one of it (`continues`)."""
+    return lambda record: same_run(cfg, digest, record) or (cfg.run.extend and continues(cfg, digest, record))
+
+
 def data_record(dataset: data_lib.Dataset) -> dict:
     """What `results.json` says of the data (and what `load_run` needs to rebuild the model)."""
     scaler = {"low": np.asarray(dataset.scaler.low).tolist(), "span": np.asarray(dataset.scaler.span).tolist()}
@@ -210,7 +235,7 @@ def folder_claim(cfg: config_lib.Config, out_dir: str, digest: str | None,
                  own: tuple[str, ...] = ()) -> claim_lib.Claim:
     """What a run of `cfg` (on data of `digest`) asks of `out_dir`; `own` as in `writes`."""
     return claim_lib.Claim(out_dir, writes=writes(cfg, own), may_write=(*PRODUCED, *own),
-                            is_this_run=lambda record: same_run(cfg, digest, record),
+                            is_this_run=accepts(cfg, digest),
                             is_project_record=written_by_project, overwrite=cfg.run.overwrite)
 
 
@@ -240,7 +265,7 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
     if started is not None:
         clock.seconds["startup"] = time.perf_counter() - started
     fp = fingerprint(cfg, digest)
-    is_this_run = lambda record: same_run(cfg, digest, record)  # noqa: E731
+    is_this_run = accepts(cfg, digest)
     takeover = claim.check()
     with clock.phase("data"):
         dataset = build_dataset(cfg)
@@ -268,6 +293,7 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
     ckpt_lib.write_json_atomic(os.path.join(out_dir, TIMING), clock.timing() | train_info
                                | {"backend": jax.default_backend()})
     ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)  # last: the run is complete
+    loggers_lib.log_results(cfg.run.loggers, out_dir, results, results["config"], str(cfg.run.wandb_mode))
     if failed is not None:
         raise failed
     return results

@@ -144,15 +144,16 @@ def check_resumable(cfg: config_lib.Config, out_dir: str, is_this_run) -> None:
         latest = ckpts.latest_epoch()
         if latest is None:
             return
-        if not cfg.run.resume:
-            raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass run.resume=true to continue it "
-                                         "or run.overwrite=true to start afresh")
+        if not (cfg.run.resume or cfg.run.extend):
+            raise config_lib.ConfigError(f"{out_dir} already holds checkpoints; pass run.resume=true to continue it, "
+                                         "run.extend=true to train it longer, or run.overwrite=true to start afresh")
         try:
             meta = ckpts.meta(latest)
         except Exception:  # an unreadable newest checkpoint: `resume` sets it aside and checks an older one
             return
         if not is_this_run(meta):
-            raise config_lib.ConfigError(f"run.resume=true but {out_dir} was trained with a different config")
+            raise config_lib.ConfigError(f"run.resume=true but {out_dir} was trained with a different config"
+                                         + ("" if cfg.run.extend else " (run.extend=true continues a shorter one)"))
     finally:
         ckpts.close()
 
@@ -236,7 +237,8 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
     """
     rows = read_metrics(metrics_path, start)
     lines = [json.dumps(row) for row in rows]  # each row serialized once: the file is rewritten per chunk
-    writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), rows)
+    writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), rows,
+                                       config=plan.recorded_config, wandb_mode=str(cfg.run.wandb_mode))
     compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
     key, hyper = train_lib.compile_key(plan.step_cfg), train_lib.hyperparameters(plan.step_cfg)
     epoch, saves, last_save, saved_at = start, 0, time.perf_counter(), start

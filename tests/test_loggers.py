@@ -75,21 +75,40 @@ def _wandb_records(path):
             pending = b""
 
 
-def test_wandb_offline_run_holds_the_scalars(logged_run):
+def test_wandb_offline_run_holds_the_scalars_the_config_and_the_final_errors(logged_run):
     from wandb.proto import wandb_internal_pb2
 
+    from tcblran_jax.loggers import wandb_id
+
     out, rows = logged_run
-    (events,) = (out / "wandb").glob("offline-run-*/run-*.wandb")
-    logged = {}
-    for record in _wandb_records(events):
-        entry = wandb_internal_pb2.Record.FromString(record)
-        if entry.WhichOneof("record_type") == "history":
-            items = {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in entry.history.item}
-            logged[entry.history.step.num] = items
+    logged, config, summary, ids = {}, {}, {}, set()
+    for events in sorted((out / "wandb").glob("offline-run-*/run-*.wandb")):  # training, then the final metrics
+        ids.add(events.stem.split("-", 1)[1])
+        for record in _wandb_records(events):
+            entry = wandb_internal_pb2.Record.FromString(record)
+            kind = entry.WhichOneof("record_type")
+            if kind == "history":
+                items = {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in entry.history.item}
+                logged[entry.history.step.num] = items
+            elif kind == "run":
+                config |= {item.key: json.loads(item.value_json) for item in entry.run.config.update}
+            elif kind == "summary":
+                summary |= {item.key: json.loads(item.value_json) for item in entry.summary.update}
+    assert ids == {wandb_id(str(out))} and wandb_id(str(out)).startswith(out.name[:20])  # one run, its folder's
     assert sorted(logged) == [r["epoch"] for r in rows]
     for row in rows:
         assert logged[row["epoch"]]["loss/seed0"] == pytest.approx(row["loss"][0], rel=1e-12)
         assert logged[row["epoch"]]["lr"] == row["lr"]
+    results = json.loads((out / "results.json").read_text())
+    assert config["train"] == results["config"]["train"] and config["model"]["name"] == results["config"]["model"]["name"]
+    assert summary["test/median"] == pytest.approx(results["evaluation"]["summary"]["median"], rel=1e-12)
+
+
+def test_two_folders_of_one_name_are_two_wandb_runs(tmp_path):
+    from tcblran_jax.loggers import wandb_id
+
+    first, second = wandb_id(str(tmp_path / "a" / "0_pendulum_clean_blran")), wandb_id(str(tmp_path / "b" / "0_pendulum_clean_blran"))
+    assert first != second and first.startswith("0_pendulum_clean_blran-") and len(first) <= 64
 
 
 def test_an_unknown_logger_is_refused_at_composition():

@@ -58,3 +58,29 @@ def test_bad_export_arguments_are_one_line(args, needle):
 def test_predict_names_missing_arguments():
     proc = cli("experiments.predict", "run_dir=x", timeout=120)
     assert proc.returncode == 2 and "missing argument(s) ['input=...', 'output=...']" in proc.stderr
+
+
+def test_a_launcher_without_its_plugin_names_the_extra_to_install():
+    from hydra.errors import MissingConfigException
+
+    from tcblran_jax.cli import hydra_error_line
+
+    err = MissingConfigException("In 'hydra/launcher/local': Could not find 'hydra/launcher/submitit_local'\n\n"
+                                 "Config search path:\n\tprovider=hydra, path=pkg://hydra.conf")
+    assert hydra_error_line(err).endswith("pip install 'tcblran-jax[slurm]')")
+    assert "\n" not in hydra_error_line(err) and "search path" not in hydra_error_line(err)
+
+
+def test_a_sweep_ends_with_the_table_of_its_jobs(run_dir, tmp_path, capsys):
+    import shutil
+    import types
+
+    from tcblran_studies.jobs import JobTable
+
+    shutil.copytree(run_dir, tmp_path / "0_pendulum_clean_tcblran")
+    (tmp_path / "1_pendulum_clean_blran").mkdir()  # a job that did not finish
+    JobTable().on_multirun_end(types.SimpleNamespace(hydra=types.SimpleNamespace(sweep=types.SimpleNamespace(
+        dir=str(tmp_path)))))
+    out = capsys.readouterr().out
+    assert "2 jobs in" in out and "| 1_pendulum_clean_blran | - | not finished (no results.json) |" in out
+    assert "| 0_pendulum_clean_tcblran | pendulum/clean/tcblran | finished |" in out

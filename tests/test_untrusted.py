@@ -615,3 +615,18 @@ def test_28_5_a_refused_process_leaves_the_folder_and_its_hydra_record_as_they_w
     for name, text in report["record"].items():  # what the run writes into .hydra/ once it owns the folder
         assert (tmp_path / "mirror" / ".hydra" / name).read_text() == text, name
     assert sorted(report["record"]) == ["config.yaml", "hydra.yaml", "overrides.yaml"]
+
+
+# issue 30, item 7: a finished run is trained longer with run.extend=true, as if trained that long at once
+def test_a_finished_run_is_extended_to_more_epochs_as_a_run_trained_that_long(finished, tmp_path):
+    out = _copy_run(finished[0], tmp_path / "run")
+    longer = tiny(train={"epochs": 20})
+    with pytest.raises(ConfigError, match="run.extend=true continues a shorter one|another config"):
+        run_lib.train_and_evaluate(tiny(train={"epochs": 20}, run={"resume": True}), str(out))
+    extended = run_lib.train_and_evaluate(tiny(train={"epochs": 20}, run={"extend": True}), str(out))
+    whole = run_lib.train_and_evaluate(longer, str(tmp_path / "whole"))
+    assert extended["fingerprint"] == whole["fingerprint"] == run_lib.fingerprint(longer)
+    assert extended["evaluation"]["summary"] == whole["evaluation"]["summary"]
+    assert (out / "metrics.jsonl").read_text() == (tmp_path / "whole" / "metrics.jsonl").read_text()
+    with pytest.raises(ConfigError, match="another config"):  # shorter, or another setting: not an extension
+        run_lib.train_and_evaluate(tiny(train={"epochs": 20, "lr": 0.02}, run={"extend": True}), str(out))

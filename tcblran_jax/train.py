@@ -21,7 +21,7 @@ from tcblran_jax import averaging
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax import pieces
-from tcblran_jax.windows import Windows
+from tcblran_jax.windows import Series, Windows
 
 
 class Start(NamedTuple):
@@ -242,8 +242,7 @@ def run_epochs(state: TrainState, windows: Windows, first_epoch, *, cfg: StepCon
         order = jax.random.permutation(jax.random.fold_in(key, epoch), cfg.num_blocks)
 
         def block_body(state, block):
-            batch = jax.tree.map(lambda v: jax.lax.dynamic_slice_in_dim(v, block * m, m, axis=0), windows)
-            return train_step(state, batch, epoch, cfg=cfg)
+            return train_step(state, batch_of(windows, block * m, m, cfg.weights.horizon), epoch, cfg=cfg)
 
         state, metrics = jax.lax.scan(block_body, state, order)
         metrics = jax.tree.map(jnp.mean, metrics)
@@ -253,6 +252,14 @@ def run_epochs(state: TrainState, windows: Windows, first_epoch, *, cfg: StepCon
 
     epochs = first_epoch + jnp.arange(num_epochs, dtype=jnp.int32)
     return jax.lax.scan(epoch_body, state, epochs)
+
+
+def batch_of(data, first, size: int, horizon: int) -> Windows:
+    """The `size` windows from the `first`-th of `data`: materialised `Windows` sliced, or a
+    `Series` gathered by index (`windows.Series.block`): the same arrays either way."""
+    if isinstance(data, Series):
+        return data.block(first, size, horizon)
+    return jax.tree.map(lambda v: jax.lax.dynamic_slice_in_dim(v, first, size, axis=0), data)
 
 
 def run_epochs_seeds(state, windows, first_epoch, stop=None, *, cfg: StepConfig, num_epochs: int,
@@ -322,6 +329,11 @@ def finalize_seeds(params, data, *, spec: model_lib.ModelSpec):
         return spec.operator.finalize(spec, p, pieces.Encoded(zs, tuple(data[0]), tuple(data[1])))
 
     return jax.vmap(one)(params)
+
+
+def series_to_device(series: Series) -> Series:
+    """A `Series` as device arrays (float32 data, int32 indices)."""
+    return Series(*(jnp.asarray(a) for a in series))
 
 
 def windows_to_device(windows: Windows, horizon: int) -> Windows:

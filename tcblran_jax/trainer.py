@@ -94,11 +94,11 @@ def plan(cfg: config_lib.Config, step_cfg: train_lib.StepConfig, fingerprint: st
                 recorded_config=config_lib.recorded(cfg))
 
 
-def device_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows:
-    """The scaled training windows of every trajectory, float32, replicated over the seed mesh."""
-    horizon, batch = plan.step_cfg.weights.horizon, plan.step_cfg.batch_size
-    windows = windows_lib.dataset_windows(dataset, horizon, batch)
-    return devices_lib.replicate(train_lib.windows_to_device(windows, horizon), plan.mesh)
+def device_windows(dataset: Dataset, plan: Plan) -> windows_lib.Series:
+    """The scaled training trajectories and their windows' starts (`windows.Series`: each batch is
+    gathered from them in the step), float32, replicated over the seed mesh."""
+    series = windows_lib.dataset_series(dataset, plan.step_cfg.batch_size)
+    return devices_lib.replicate(train_lib.series_to_device(series), plan.mesh)
 
 
 def device_stop_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows | None:

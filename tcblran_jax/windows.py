@@ -1,15 +1,20 @@
 """Training windows: every start index of a trajectory with its next `horizon` observations and
-inputs, cut into whole batches of consecutive start indices."""
+inputs, cut into whole batches of consecutive start indices.
+
+Training keeps the trajectories once (`Series`) and gathers each batch's windows by index inside
+the compiled step, so its memory is the data, not every window's copy of it; `Windows` are the same
+windows materialised (the held-out ones, tests, benchmarks).
+"""
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from tcblran_jax.data import Dataset
-
-
 
 
 class Windows(NamedTuple):
@@ -32,6 +37,48 @@ def training_windows(y: np.ndarray, u: np.ndarray, horizon: int) -> Windows:
     u_pad = np.concatenate([u, np.zeros((horizon + 1, m), u.dtype)])
     idx = np.arange(t)[:, None] + np.arange(horizon + 1)[None, :]
     return Windows(y=y_pad[idx], u=u_pad[idx[:, :horizon]], mask=idx < t)
+
+
+class Series(NamedTuple):
+    """The training trajectories one after another, and where their windows start.
+
+    `y (T, n)` the scaled observations; `u (T, m)` the inputs, each trajectory's padded by one zero
+    row so that `u[t]` acts between `y[t]` and `y[t+1]`; `starts (N,)` every window's first index, cut
+    to whole batches per trajectory; `ends (N,)` the index just past its trajectory. Window `i` is
+    `windows(self, i)`: exactly `training_windows` of its trajectory at that start.
+    """
+
+    y: jax.Array
+    u: jax.Array
+    starts: jax.Array
+    ends: jax.Array
+
+    def block(self, first, size: int, horizon: int) -> Windows:
+        """The `size` windows from the `first`-th start (traced), gathered: `Windows` of `horizon` steps."""
+        starts = jax.lax.dynamic_slice_in_dim(self.starts, first, size)
+        ends = jax.lax.dynamic_slice_in_dim(self.ends, first, size)
+        t = starts[:, None] + jnp.arange(horizon + 1)[None, :]  # (M, K+1)
+        inside = t < ends[:, None]
+        index = jnp.minimum(t, self.y.shape[0] - 1)  # past the data: masked, and zero as training_windows pads
+        y = jnp.where(inside[..., None], self.y[index], jnp.zeros((), self.y.dtype))
+        u = jnp.where(inside[:, :horizon, None], self.u[index[:, :horizon]], jnp.zeros((), self.u.dtype))
+        return Windows(y, u, inside)
+
+
+def dataset_series(dataset: Dataset, batch_size: int) -> Series:
+    """The scaled training trajectories as one float32 `Series`, windows cut to whole batches (as
+    `dataset_windows` cuts them), on the host."""
+    ys, us, starts, ends, offset = [], [], [], [], 0
+    for y, u in dataset.train_trajectories:
+        t = y.shape[0]
+        ys.append(np.asarray(dataset.scaler.scale(y), np.float32))
+        us.append(np.concatenate([np.asarray(u, np.float32), np.zeros((1, u.shape[1]), np.float32)]))
+        keep = num_blocks(t, batch_size) * batch_size
+        starts.append(offset + np.arange(keep))
+        ends.append(np.full(keep, offset + t))
+        offset += t
+    return Series(np.concatenate(ys), np.concatenate(us), np.concatenate(starts).astype(np.int32),
+                  np.concatenate(ends).astype(np.int32))
 
 
 def num_blocks(n_train: int, batch_size: int) -> int:

@@ -23,7 +23,7 @@ import sys
 
 QUICK = os.environ.get("TCBLRAN_EXAMPLES_QUICK") == "1"  # the test suite's tiny configuration
 size = ["+debug=small", "train.epochs=5", "data.num_eval=5"] if QUICK else []
-sweep = ["system=pendulum", "noise=clean,20db", "model=blran,tcblran"] if QUICK else \
+sweep = ["system=pendulum", "noise=clean", "model=blran,tcblran"] if QUICK else \
         ["system=pendulum,duffing", "noise=clean,20db,10db", "model=blran,tcblran"]
 subprocess.run([sys.executable, "-m", "experiments.reproduce", *sweep, *size, "hydra.sweep.dir=sweep/runs"],
                check=True)

@@ -72,7 +72,7 @@ def _biased_states(static, p, y, u):
     return forward(inner, p, y, u) + p["bias"][None]
 
 
-@pytest.mark.parametrize("gain", [1.0, 0.5])
+@pytest.mark.parametrize("gain", [pytest.param(1.0, marks=pytest.mark.slow), 0.5])
 def test_offset_free_mpc_removes_a_constant_model_bias(pendulum, gain):
     """A model off by a constant leaves plain MPC that offset from the reference; the offset-free
     estimate learns the constant (exactly, one step after the first, with gain 1) and tracks like the oracle."""
@@ -166,7 +166,7 @@ def test_learned_predictor_is_the_models_prediction(learned, pendulum):
     np.testing.assert_allclose(median, np.asarray(learned.predict(y0, u, "median")) @ Q, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("ensemble", [None, "median"])  # "mean" shares all but `ensemble_of`'s reduction
+@pytest.mark.parametrize("ensemble", [None, pytest.param("median", marks=pytest.mark.slow)])  # "mean" shares all but `ensemble_of`'s reduction
 def test_linearised_residuals_match_forward_mode_of_the_residuals(learned, pendulum, ensemble):
     """The learned predictors' chained Jacobian (forward through the latents, reverse through the
     decoder), through the residuals, against `jax.jacfwd` of the residuals themselves."""

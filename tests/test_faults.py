@@ -131,13 +131,13 @@ def test_existing_checkpoints_without_resume_are_refused(reference_run):
     "override, needle",
     [
         (["system=nope"], "system"),
-        (["model.k_m=40"], "model.k_m"),
+        pytest.param(["model.k_m=40"], "model.k_m", marks=pytest.mark.slow),
         pytest.param(["train.decay_epochs=[100,30]"], "train.decay_epochs", marks=pytest.mark.slow),
         pytest.param(["noise.snr_db=loud"], "snr_db", marks=pytest.mark.slow),
         pytest.param(["system=from_file"], "data.path", marks=pytest.mark.slow),
         (["train.no_such_key=1"], "no_such_key"),
         (["model.k_m=abc"], "model.k_m=abc: Value 'abc' of type 'str' could not be converted to Integer"),
-        (["train.epochs=["], "no viable alternative at input '['"),
+        pytest.param(["train.epochs=["], "no viable alternative at input '['", marks=pytest.mark.slow),
     ],
 )
 def test_bad_config_is_one_line_and_exit_2_before_compute(override, needle, tmp_path):
@@ -153,7 +153,8 @@ def test_bad_config_is_one_line_and_exit_2_before_compute(override, needle, tmp_
     "arrays, needle",
     [
         ({"y": np.zeros((50, 3, 1)), "u": np.zeros((49, 1)), "dt": 0.1}, "y: expected rank 2"),
-        ({"y": np.zeros((50, 3)), "u": np.zeros((40, 1)), "dt": 0.1}, "u: length 40"),
+        pytest.param({"y": np.zeros((50, 3)), "u": np.zeros((40, 1)), "dt": 0.1}, "u: length 40",
+                     marks=pytest.mark.slow),
         pytest.param({"y": np.full((50, 3), np.nan), "u": np.zeros((49, 1)), "dt": 0.1}, "y: contains",
                      marks=pytest.mark.slow),
         pytest.param({"y": np.zeros((5, 3)), "u": np.zeros((4, 1)), "dt": 0.1}, "y: 5 samples", marks=pytest.mark.slow),
@@ -626,7 +627,7 @@ def test_28_10_a_missing_logger_package_is_named(tmp_path, monkeypatch):
                               "pip install 'tcblran-jax[tracking]'")
 
     class Unimportable:
-        def __init__(self, *args):
+        def __init__(self, *args, **kwargs):
             raise ImportError("a broken installation")  # an ImportError without a module name
 
     monkeypatch.setitem(loggers.WRITERS, "wandb", Unimportable)

@@ -46,6 +46,7 @@ def test_reproduce_writes_every_output(grid):
     assert "| pendulum/clean |" in md and "| pendulum/20db |" in md
 
 
+@pytest.mark.slow  # CI's budget: run before resolving (pytest -m slow)
 def test_reproduce_reuses_finished_runs(grid):
     before = {p: os.path.getmtime(grid / "runs" / p / "metrics.jsonl") for p in os.listdir(grid / "runs")
               if (grid / "runs" / p).is_dir()}
@@ -89,6 +90,7 @@ def test_predict_refuses_bad_input(grid, tmp_path):
     assert not (tmp_path / "out.npz").exists()
 
 
+@pytest.mark.slow  # CI's budget: tests/test_episodes.py and examples/own_data.py train on files by default
 def test_from_file_trains_and_evaluates_on_the_files_test_arrays(tmp_path):
     rng = np.random.default_rng(0)
     system = vdp()
@@ -127,6 +129,7 @@ def test_ablation_chooses_on_validation_only(grid):
     assert (grid / "ablation.md").exists()
 
 
+@pytest.mark.slow  # CI's budget: run before resolving
 def test_data_seed_report_reads_the_grid(grid, tmp_path):
     out = tmp_path / "seeds"
     proc = cli("experiments.data_seeds", f"out={out}", f"grids=[{grid}]")

@@ -112,9 +112,9 @@ def test_the_command_chooses_reports_and_resumes(tmp_path):
 
 @pytest.mark.parametrize("arg, message", [
     ("select_seeds=[0,x]", "select_seeds"),
-    ("report_seeds=[1,2]", "at least 5"),
-    ("systems=[pendulum,foo]", "systems=['pendulum', 'foo']: expected one or more of"),
-    ("noises=[]", "noises=[]: expected one or more of"),
+    pytest.param("report_seeds=[1,2]", "at least 5", marks=pytest.mark.slow),  # CI's budget: one by default
+    pytest.param("systems=[pendulum,foo]", "systems=['pendulum', 'foo']: expected one or more of", marks=pytest.mark.slow),
+    pytest.param("noises=[]", "noises=[]: expected one or more of", marks=pytest.mark.slow),
 ])
 def test_the_command_refuses_bad_seeds_and_systems(arg, message, tmp_path):
     proc = cli("experiments.protocol", arg, f"out={tmp_path / 'protocol'}")

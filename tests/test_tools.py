@@ -19,10 +19,15 @@ def run_dir(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("module, key", [("experiments.predict", "run_dir"), ("experiments.export", "run_dir"),
-                                         ("experiments.protocol", "select_seeds"), ("experiments.ablate", "compare"),
-                                         ("experiments.data_seeds", "grids"), ("experiments.beyond", "dry_run"),
-                                         ("experiments.benchmark", "torch_python"),
+def _slow(*values):
+    return pytest.param(*values, marks=pytest.mark.slow)  # CI's budget: two commands by default, all with -m slow
+
+
+@pytest.mark.parametrize("module, key", [("experiments.predict", "run_dir"), _slow("experiments.export", "run_dir"),
+                                         _slow("experiments.protocol", "select_seeds"),
+                                         _slow("experiments.ablate", "compare"), _slow("experiments.data_seeds", "grids"),
+                                         _slow("experiments.beyond", "dry_run"),
+                                         _slow("experiments.benchmark", "torch_python"),
                                          ("experiments.control", "allow_target")])
 def test_help_names_the_command_and_its_keys(module, key):
     import ast
@@ -48,8 +53,8 @@ def test_export_npz_from_the_command_line_is_the_loaded_model(run_dir, tmp_path)
 
 
 @pytest.mark.parametrize("args, needle", [(["format=npz"], "missing argument run_dir"),
-                                          (["run_dir=/no/such/run"], "holds no results.json"),
-                                          (["num_steps=0", "run_dir=x"], "num_steps=0 must be >= 1")])
+                                          _slow(["run_dir=/no/such/run"], "holds no results.json"),
+                                          _slow(["num_steps=0", "run_dir=x"], "num_steps=0 must be >= 1")])
 def test_bad_export_arguments_are_one_line(args, needle):
     proc = cli("experiments.export", *args, timeout=120)
     assert proc.returncode == 2 and needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr

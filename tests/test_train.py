@@ -346,6 +346,7 @@ def test_parameter_average_is_a_moving_average_of_the_steps_parameters():
     assert averaging.averaged(state_plain) is None
 
 
+@pytest.mark.slow  # CI's budget: run before resolving (pytest -m slow)
 def test_training_keeps_the_average_beside_unchanged_parameters(state3):
     """Keeping the average leaves training's parameters bit-identical; `model_params` (what a run
     evaluates and saves) is the average, which differs from the last step's parameters."""

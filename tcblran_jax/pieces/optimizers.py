@@ -10,9 +10,13 @@ global-norm clipping (`train.grad_clip`) before it, the learning-rate schedule (
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import inspect
 
-import optax
+
+def _optax():
+    """optax, imported when an optimiser is built: loading a model (no training) never imports it."""
+    return importlib.import_module("optax")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,7 +24,7 @@ class Optimizer:
     """`transform(step_cfg, schedule) -> optax.GradientTransformation`; `schedule(count)` is the
     learning rate at optimiser step `count`, `step_cfg` the `train.StepConfig` (its values traced)."""
 
-    def transform(self, step_cfg, schedule) -> optax.GradientTransformation:
+    def transform(self, step_cfg, schedule) -> "optax.GradientTransformation":  # noqa: F821
         raise NotImplementedError
 
 
@@ -29,7 +33,7 @@ class AdamW(Optimizer):
     """The paper's AdamW."""
 
     def transform(self, step_cfg, schedule):
-        return optax.adamw(schedule, weight_decay=step_cfg.weight_decay)
+        return _optax().adamw(schedule, weight_decay=step_cfg.weight_decay)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,12 +46,12 @@ class Optax(Optimizer):
     def __post_init__(self):
         options = self.options.items() if isinstance(self.options, dict) else self.options
         object.__setattr__(self, "options", tuple(sorted((str(k), v) for k, v in options)))
-        factory = getattr(optax, self.name, None) if isinstance(self.name, str) and not self.name.startswith("_") else None
+        factory = getattr(_optax(), self.name, None) if isinstance(self.name, str) and not self.name.startswith("_") else None
         if not callable(factory) or "learning_rate" not in inspect.signature(factory).parameters:
             raise ValueError(f"name={self.name!r} is not an optax optimiser taking a learning_rate")
 
     def transform(self, step_cfg, schedule):
-        factory = getattr(optax, self.name)
+        factory = getattr(_optax(), self.name)
         options = dict(self.options)
         if "weight_decay" in inspect.signature(factory).parameters and "weight_decay" not in options:
             options["weight_decay"] = step_cfg.weight_decay

@@ -16,7 +16,7 @@ import os
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import ablation, report
 
@@ -26,7 +26,7 @@ class AblateConfig:
     out: str = "results"  # a grid folder of experiments.reproduce (with runs/)
     compare: dict[str, str] = dataclasses.field(default_factory=dict)  # NAME: DIR of option grids, on validation
     allow_target: list[str] = dataclasses.field(default_factory=list)  # system._target_s the runs may import
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="ablate_schema", node=AblateConfig)

@@ -16,7 +16,7 @@ from omegaconf import MISSING, OmegaConf
 
 from tcblran_bench import control as bench
 from tcblran_jax import checkpoint as ckpt_lib
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 
 
@@ -28,7 +28,7 @@ class BenchmarkControlConfig:
     steps: int = 60  # control steps of each closed loop
     solves: int = 200  # timed single solves per controller
     seeds: int = 3  # model seeds controlled one by one
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="benchmark_control_schema", node=BenchmarkControlConfig)

@@ -22,7 +22,7 @@ import sys
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import one_line_config_errors
+from tcblran_jax.cli import ToolRun, one_line_config_errors
 from tcblran_studies.grid import MODELS
 
 DATA_SEEDS = (0, 1, 2)
@@ -83,6 +83,7 @@ def commands() -> list[list[str]]:
 @dataclasses.dataclass
 class BeyondConfig:
     dry_run: bool = False  # print the commands only
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="beyond_schema", node=BeyondConfig)

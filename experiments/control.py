@@ -19,7 +19,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import folder, loading
-from tcblran_jax.cli import check_counts, one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, check_counts, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_jax.choices import Split
 from tcblran_jax.control import MPC, Solver, Task
@@ -55,7 +55,7 @@ class ControlCommand:
     control: ControlSettings = dataclasses.field(default_factory=ControlSettings)
     out: Optional[str] = None  # default run_dir/control_TASK
     allow_target: list[str] = dataclasses.field(default_factory=list)  # system._target_s trusted to import
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="control_schema", node=ControlCommand)

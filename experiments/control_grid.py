@@ -21,7 +21,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from experiments.control import ControlSettings, setting
-from tcblran_jax.cli import check_choices, invocation, one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, check_choices, invocation, one_line_config_errors, refuse_bad_input
 from tcblran_studies import control_grid
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 
@@ -41,7 +41,7 @@ class ControlGridConfig:
     train: bool = True  # false: study only the runs that are already trained
     train_overrides: list[str] = dataclasses.field(default_factory=list)  # for experiments.reproduce
     control: ControlSettings = dataclasses.field(default_factory=ControlSettings)
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="control_grid_schema", node=ControlGridConfig)

@@ -14,7 +14,7 @@ import dataclasses
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import check_counts, invocation, one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, check_counts, invocation, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import control_iterations
 
@@ -26,7 +26,7 @@ class ControlIterationsConfig:
     iterations: list[int] = dataclasses.field(default_factory=lambda: [1, 2, 3, 5])  # the largest: the reference
     num_ics: int = 10
     seeds: int = 3  # model seeds controlled one by one
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="control_iterations_schema", node=ControlIterationsConfig)

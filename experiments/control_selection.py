@@ -18,7 +18,7 @@ import os
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import invocation, one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, invocation, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import control_selection
 
@@ -26,7 +26,7 @@ from tcblran_studies import control_selection
 @dataclasses.dataclass
 class ControlSelectionConfig:
     out: str = "results/control_selection"  # a control grid's folder (with control_summary.json)
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="control_selection_schema", node=ControlSelectionConfig)

@@ -15,7 +15,7 @@ import dataclasses
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 from tcblran_studies import data_seeds
 
@@ -25,7 +25,7 @@ class DataSeedsConfig:
     grids: list[str] = dataclasses.field(default_factory=list)  # grid folders, each with runs/
     out: str = "results/data_seeds"  # output path without extension
     allow_target: list[str] = dataclasses.field(default_factory=list)  # system._target_s the runs may import
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="data_seeds_schema", node=DataSeedsConfig)

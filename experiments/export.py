@@ -24,7 +24,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import export, folder, loading
-from tcblran_jax.cli import check_counts, one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, check_counts, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 
 
@@ -42,7 +42,7 @@ class ExportConfig:
     num_steps: Optional[int] = None  # format=jax: a fixed prediction horizon K (default: any K, at call time)
     batch: Optional[int] = None  # format=jax: a fixed N (default: any N)
     platforms: Optional[list[str]] = None  # format=jax: where it may run, e.g. [cpu,cuda] (default: this backend)
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="export_schema", node=ExportConfig)

@@ -18,7 +18,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_jax import inference
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 
 
@@ -28,7 +28,7 @@ class PredictConfig:
     input: str = MISSING  # IN.npz
     output: str = MISSING  # OUT.npz (not the input, not in a run folder)
     overwrite: bool = False  # replace an existing OUT.npz
-    debug: bool = False  # tracebacks instead of one-line errors
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="predict_schema", node=PredictConfig)

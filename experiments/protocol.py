@@ -19,7 +19,7 @@ import dataclasses
 import hydra
 from hydra.core.config_store import ConfigStore
 
-from tcblran_jax.cli import check_choices, invocation, one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import ToolRun, check_choices, invocation, one_line_config_errors, refuse_bad_input
 from tcblran_studies import protocol
 from tcblran_studies.grid import NOISES, SYSTEMS
 
@@ -33,7 +33,7 @@ class ProtocolConfig:
     report_seeds: list[int] = dataclasses.field(default_factory=lambda: list(protocol.REPORT_SEEDS))
     stop_after_selection: bool = False  # choose, but do not run the report
     train_overrides: list[str] = dataclasses.field(default_factory=list)  # Hydra overrides of every run
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 ConfigStore.instance().store(name="protocol_schema", node=ProtocolConfig)

@@ -29,7 +29,7 @@ from tcblran_bench.report import format_report
 from tcblran_bench.settings import QUICK, SETTINGS, Plan, compose, prepare
 from tcblran_bench.targets import check_targets
 from tcblran_jax import trainer as trainer_lib
-from tcblran_jax.cli import check_choices, check_counts
+from tcblran_jax.cli import ToolRun, check_choices, check_counts
 from tcblran_jax.config import ConfigError
 
 PARTS = ("real", "profile", "grid", "memory", "startup")  # what skip=[...] may leave out
@@ -53,7 +53,7 @@ class BenchmarkConfig:
     torch_python: Optional[str] = None  # a Python with torch (the [bench] extra): also time the PyTorch step
     torch_reference: Optional[str] = None  # with torch_python: also run this PyTorch reference script
     overrides: list[str] = dataclasses.field(default_factory=list)  # Hydra overrides of every setting
-    debug: bool = False
+    run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
 
 
 def check(cfg) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import os
@@ -59,8 +60,16 @@ def usage(job_name: str) -> str:
     return f"{names} [key=value ...]\n\n{doc.strip()}\n\nEvery key is in the config below, with its default.\n"
 
 
+@dataclasses.dataclass
+class ToolRun:
+    """A tool's process options, spelt as experiments.run's (whose `debug` is a config group):
+    `run.debug=true` shows a traceback instead of a one-line error."""
+
+    debug: bool = False
+
+
 def _debugging() -> bool:
-    return bool(os.environ.get("TCBLRAN_DEBUG")) or bool({"run.debug=true", "debug=true"} & set(sys.argv))
+    return bool(os.environ.get("TCBLRAN_DEBUG")) or "run.debug=true" in sys.argv
 
 
 LAUNCHER_EXTRAS = {"submitit": "slurm", "ray": "ray"}  # a launcher plugin's config -> the extra that installs it
@@ -74,6 +83,8 @@ def hydra_error_line(err: BaseException) -> str:
     cause = err.__cause__
     detail = str(cause).strip().splitlines()[0] if cause is not None and str(cause).strip() else ""
     line = one_line(message) + (f": {detail}" if detail else "")
+    if line.startswith("Config group override must be"):  # `debug=true`: `debug` is a group of experiments.run
+        line += " (a config group takes one of its options, as +debug=small; tracebacks: run.debug=true)"
     for plugin, extra in LAUNCHER_EXTRAS.items():
         if f"hydra/launcher/{plugin}" in line:
             return f"{line} (this launcher's plugin is not installed: pip install 'tcblran-jax[{extra}]')"
@@ -95,13 +106,22 @@ def one_line_config_errors(main):
         os.environ["HYDRA_FULL_ERROR"] = "1"
         try:
             return main(*args, **kwargs)
-        except (HydraException, OmegaConfBaseException) as err:
-            if _debugging():
+        except (HydraException, OmegaConfBaseException, ValueError) as err:
+            if _debugging() or not (isinstance(err, (HydraException, OmegaConfBaseException)) or _from_hydra(err)):
                 raise
             print(f"error: {hydra_error_line(err)}", file=sys.stderr, flush=True)
             sys.exit(EXIT_BAD_INPUT)
 
     return wrapper
+
+
+def _from_hydra(err: BaseException) -> bool:
+    """Whether Hydra itself raised `err` (its defaults list raises a bare ValueError for a config
+    group given a boolean, `debug=true`), not the command it runs."""
+    tb = err.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb is not None and tb.tb_frame.f_globals.get("__name__", "").startswith("hydra.")
 
 
 def refuse_bad_input(fn):

@@ -1,5 +1,7 @@
 """The tool entry points are Hydra apps: help works, arguments are typed, bad input is one line."""
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import export, loading
 from tcblran_jax import run as run_lib
 
-from tests.helpers import cli
+from tests.helpers import REPO, cli
 
 
 @pytest.fixture(scope="module")
@@ -89,3 +91,44 @@ def test_a_sweep_ends_with_the_table_of_its_jobs(run_dir, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "2 jobs in" in out and "| 1_pendulum_clean_blran | - | not finished (no results.json) |" in out
     assert "| 0_pendulum_clean_tcblran | pendulum/clean/tcblran | finished |" in out
+
+
+def _commands():
+    """(module, its config folder, its config name) of every command, read from its `hydra.main`."""
+    import pathlib
+    import re
+
+    for path in sorted((pathlib.Path(REPO) / "experiments").glob("*.py")):
+        found = re.search(r'config_path=experiments\.(\w+), config_name="(\w+)"', path.read_text())
+        if found:
+            yield f"experiments.{path.stem}", found.group(1), found.group(2)
+
+
+def test_every_command_spells_debugging_run_debug(monkeypatch):
+    import importlib
+
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    import experiments
+    from tcblran_jax import cli as cli_lib
+
+    commands = list(_commands())
+    assert len(commands) >= 14
+    for module, folder, name in commands:
+        importlib.import_module(module)  # registers its schema
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(config_dir=getattr(experiments, folder), version_base="1.3"):
+            assert compose(config_name=name, overrides=["run.debug=true"]).run.debug is True, module
+            with pytest.raises((HydraException, OmegaConfBaseException, ValueError)) as err:
+                compose(config_name=name, overrides=["debug=true"])
+            if not isinstance(err.value, (HydraException, OmegaConfBaseException)):  # the commands with a debug group
+                assert cli_lib._from_hydra(err.value) and cli_lib.hydra_error_line(err.value).endswith(
+                    "tracebacks: run.debug=true)"), module
+    GlobalHydra.instance().clear()
+    monkeypatch.setenv("TCBLRAN_DEBUG", "")
+    for argv, debugging in ((["x", "run.debug=true"], True), (["x", "debug=true"], False), (["x"], False)):
+        monkeypatch.setattr(sys, "argv", argv)
+        assert cli_lib._debugging() is debugging

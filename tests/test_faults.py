@@ -67,6 +67,7 @@ def _flatten(tree, prefix=""):
     return {prefix: np.asarray(tree)}
 
 
+@pytest.mark.slow  # CI's budget; test_truncated_and_corrupted_latest_checkpoint_falls_back resumes by default
 def test_kill_at_a_random_point_then_resume_is_bit_identical(reference_run, tmp_path):
     ref, args = reference_run
     out = tmp_path / "killed"

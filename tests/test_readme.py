@@ -23,6 +23,7 @@ def test_readme_has_python_examples():
     assert python_blocks(README.read_text(encoding="utf-8"))
 
 
+@pytest.mark.slow  # CI's budget (examples/own_data.py, run by default, covers the same API); run before resolving
 @pytest.mark.parametrize("index", range(len(python_blocks(README.read_text(encoding="utf-8")))))
 def test_readme_python_block_runs(index, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the examples write run folders relative to the working directory

@@ -6,6 +6,7 @@ times go to `timing.json`.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -35,7 +36,7 @@ from tcblran_jax import systems as systems_lib
 from tcblran_jax import train as train_lib
 from tcblran_jax import trainer as trainer_lib
 from tcblran_jax import windows as windows_lib
-from tcblran_jax.choices import Ensemble, Logger
+from tcblran_jax.choices import Ensemble, Logger, Split
 
 log = logging.getLogger("tcblran_jax")
 
@@ -75,6 +76,30 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
         raise
     except ValueError as err:  # the simulation failed (systems.simulate): the config's system and x0
         raise config_lib.ConfigError(f"{err} (system={s.name}, system.x0={list(s.x0)})") from None
+
+
+def file_evaluation(cfg: config_lib.Config) -> config_lib.Config:
+    """A data file's run evaluates on something: a file without test arrays holds out its last
+    episode (`data.split=validation`) where it has two or more, and a held-out episode shorter
+    than `data.eval_steps` is evaluated whole. Each change is logged and is in the recorded config
+    (so in the fingerprint). The file is read here and again by `build_dataset`: its arrays on the
+    host twice for a moment, nothing on the device."""
+    d = cfg.data
+    if cfg.system.name != "from_file":
+        return cfg
+    ep = episodes_lib.load_episodes(d.path, min_samples=max(cfg.model.k_m, cfg.model.k_tm) + 1)
+    split, steps = d.split, d.eval_steps
+    if split == Split.test and not ep.test and len(ep.ys) >= 2:
+        log.info("the data file has no test arrays: its last episode (%s) is held out to evaluate the model "
+                 "(data.split=validation)", ep.names[-1])
+        split = Split.validation
+    if split == Split.validation and len(ep.ys) >= 2 and ep.ys[-1].shape[0] < steps:
+        log.info("data.eval_steps=%d is longer than the held-out episode (%s, %d samples): it is evaluated whole "
+                 "(data.eval_steps=%d)", steps, ep.names[-1], ep.ys[-1].shape[0], ep.ys[-1].shape[0])
+        steps = ep.ys[-1].shape[0]
+    if (split, steps) == (d.split, d.eval_steps):
+        return cfg
+    return dataclasses.replace(cfg, data=dataclasses.replace(d, split=split, eval_steps=steps))
 
 
 def model_spec(cfg: config_lib.Config, dataset: data_lib.Dataset) -> model_lib.ModelSpec:
@@ -186,6 +211,21 @@ def accepts(cfg: config_lib.Config, digest: str | None):
     return lambda record: same_run(cfg, digest, record) or (cfg.run.extend and continues(cfg, digest, record))
 
 
+SIMULATOR_ONLY = ("_target_", "params", "num_samples", "x0", "u_max", "hold", "signal", "lift_dim")  # no file has them
+
+
+def config_text(cfg: config_lib.Config, dataset: data_lib.Dataset) -> str:
+    """`config.yaml`: the config the run ran. A data file's run records the file's facts in
+    `system` (its `dt`, episodes and channels) instead of the simulator's fields, which do not
+    apply to it (results.json's `config`, what the fingerprint hashes, keeps every field)."""
+    d = OmegaConf.to_container(OmegaConf.structured(cfg), enum_to_str=True)
+    if cfg.system.name == "from_file":
+        d["system"] = {k: v for k, v in d["system"].items() if k not in SIMULATOR_ONLY} | {
+            "dt": dataset.dt, "episodes": dataset.info["episodes"], "obs_dim": dataset.obs_dim,
+            "input_dim": dataset.input_dim}
+    return OmegaConf.to_yaml(d)
+
+
 def data_record(dataset: data_lib.Dataset) -> dict:
     """What `results.json` says of the data (and what `load_run` needs to rebuild the model)."""
     scaler = {"low": np.asarray(dataset.scaler.low).tolist(), "span": np.asarray(dataset.scaler.span).tolist()}
@@ -250,7 +290,7 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures=None, start
     run's, before the run's first write (experiments.run writes Hydra's record there). A refused
     run changes nothing in the folder.
     """
-    cfg = config_lib.validate(config_lib.to_config(cfg))
+    cfg = file_evaluation(config_lib.validate(config_lib.to_config(cfg)))
     folder_lib.prepare(out_dir)
     digest = data_digest(cfg)
     claim = folder_claim(cfg, out_dir, digest, own)
@@ -278,7 +318,7 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
     takeover.apply()  # every refusal is behind: the folder is this run's
     if on_claim is not None:
         on_claim(out_dir)
-    ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), config_text(cfg, dataset))
     ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, trainer_lib.CHECKPOINTS))
     try:  # the last checkpoint is written while the run is evaluated, and on disk before its results
         state, train_info = trainer_lib.train(cfg, dataset, out_dir, ckpts, step_cfg, fp, clock, is_this_run, start)
@@ -321,7 +361,8 @@ def scored(cfg: config_lib.Config, dataset: data_lib.Dataset, spec, state: train
         results["early_stopping"] = {"epoch": [int(e) for e in state.best.epoch],
                                      "validation_error": [float(e) for e in state.best.error]}
     if dataset.eval_y is None:
-        log.info("the data file has no test arrays: no evaluation")
+        log.info("the data file has no test arrays and one episode: no evaluation (give it test_y0, test_u and "
+                 "test_y, or two or more episodes)")
         return results
     with clock.phase("eval"):
         results["evaluation"] = evaluation(cfg, dataset, spec, state)

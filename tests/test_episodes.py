@@ -398,3 +398,25 @@ def test_a_malformed_folder_or_episode_is_refused_by_name(tmp_path, case):
     with pytest.raises(DataError) as info:
         _dataset(make(tmp_path), **kw)
     assert message in str(info.value) and "\n" not in str(info.value), str(info.value)
+
+
+def test_a_file_without_test_arrays_is_evaluated_on_its_last_episode_and_config_yaml_records_the_file(tmp_path,
+                                                                                                      caplog):
+    eps = _episodes([40, 40, 30], n=2, m=1)
+    path = _save(tmp_path / "no_test.npz", _numbered(eps, dt=0.05))  # episodes of two lengths
+    cfg = config_lib.to_config({"system": {"name": "from_file", "n_train": None}, "data": {"path": str(path)},
+                                "train": {"seeds": 1, "epochs": 2, "batch_size": 8}, "model": {"hidden": 8},
+                                "peers": [], "run": {"log_every": 2}})
+    with caplog.at_level("INFO", logger="tcblran_jax"):
+        results = run_lib.train_and_evaluate(cfg, str(tmp_path / "run"))
+    assert "its last episode (y_2) is held out" in caplog.text and "evaluated whole" in caplog.text
+    assert results["config"]["data"]["split"] == "validation" and results["config"]["data"]["eval_steps"] == 30
+    assert results["data"]["episodes"] == 2 and results["data"]["held_out"] == "y_2"
+    per_ic = results["evaluation"]["per_seed"][0]["per_ic"]
+    assert len(per_ic) == 1  # the held-out episode, whole: one segment of its 30 samples
+    import yaml
+
+    system = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["system"]
+    assert system == {"name": "from_file", "n_train": None, "dt": 0.05, "episodes": 2, "obs_dim": 2, "input_dim": 1}
+    again = run_lib.file_evaluation(config_lib.validate(cfg))  # the same command is the same run (resumable)
+    assert run_lib.fingerprint(again, run_lib.data_digest(again)) == results["fingerprint"]

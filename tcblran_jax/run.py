@@ -211,7 +211,7 @@ def accepts(cfg: config_lib.Config, digest: str | None):
     return lambda record: same_run(cfg, digest, record) or (cfg.run.extend and continues(cfg, digest, record))
 
 
-SIMULATOR_ONLY = ("_target_", "params", "num_samples", "x0", "u_max", "hold", "signal", "lift_dim")  # no file has them
+SIMULATOR_ONLY = ("num_samples", "x0", "u_max", "hold", "signal", "lift_dim")  # no data file has them
 
 
 def config_text(cfg: config_lib.Config, dataset: data_lib.Dataset) -> str:
@@ -220,7 +220,8 @@ def config_text(cfg: config_lib.Config, dataset: data_lib.Dataset) -> str:
     apply to it (results.json's `config`, what the fingerprint hashes, keeps every field)."""
     d = OmegaConf.to_container(OmegaConf.structured(cfg), enum_to_str=True)
     if cfg.system.name == "from_file":
-        d["system"] = {k: v for k, v in d["system"].items() if k not in SIMULATOR_ONLY} | {
+        unset = () if cfg.system._target_ else ("_target_", "params")  # a file's run may name its plant for control
+        d["system"] = {k: v for k, v in d["system"].items() if k not in SIMULATOR_ONLY + unset} | {
             "dt": dataset.dt, "episodes": dataset.info["episodes"], "obs_dim": dataset.obs_dim,
             "input_dim": dataset.input_dim}
     return OmegaConf.to_yaml(d)

@@ -13,6 +13,7 @@ import os as _os
 import time as _time
 
 STARTED = _time.perf_counter()  # the process's start of work: timing.json's startup_s counts from here
+STARTED_AT = _time.time()  # the same moment on the wall clock: what this process made is newer
 
 from tcblran_studies.machine import usable_cores  # noqa: E402
 

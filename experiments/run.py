@@ -28,8 +28,9 @@ from omegaconf import OmegaConf, read_write
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import config as config_lib
+from tcblran_jax import folder as folder_lib
 from tcblran_jax import run as run_lib
-from tcblran_jax.cli import one_line_config_errors, refuse_bad_input
+from tcblran_jax.cli import BAD_INPUT, one_line_config_errors, refuse_bad_input
 from tcblran_studies import plots
 
 config_lib.register()
@@ -60,13 +61,20 @@ def share_cores(cfg: config_lib.Config) -> config_lib.Config:
 
 @refuse_bad_input
 def task(cfg) -> None:
-    """Train and evaluate one composed config into Hydra's output folder (also `experiments.reproduce`'s jobs)."""
-    record = hydra_record(cfg)
-    typed = share_cores(config_lib.validate(config_lib.to_config(cfg)))
+    """Train and evaluate one composed config into Hydra's output folder (also `experiments.reproduce`'s jobs).
+    A refused run removes the folder Hydra made for it, if it made one: a refused process leaves nothing."""
     out_dir = HydraConfig.get().runtime.output_dir  # hydra.run.dir, or the sweep's subdir
-    own = (f"{FIGURE}.png", f"{FIGURE}.pdf", RECORD, *job_log(out_dir))
-    run_lib.train_and_evaluate(typed, out_dir, figures=error_vs_time, started=experiments.STARTED, own=own,
-                               on_claim=lambda folder: write_record(record, folder))
+    made_here = folder_lib.is_new_and_empty(out_dir, experiments.STARTED_AT)
+    try:
+        record = hydra_record(cfg)
+        typed = share_cores(config_lib.validate(config_lib.to_config(cfg)))
+        own = (f"{FIGURE}.png", f"{FIGURE}.pdf", RECORD, *job_log(out_dir))
+        run_lib.train_and_evaluate(typed, out_dir, figures=error_vs_time, started=experiments.STARTED, own=own,
+                                   on_claim=lambda folder: write_record(record, folder))
+    except BAD_INPUT:
+        if made_here:
+            folder_lib.remove_left_behind(out_dir)
+        raise
     logging.getLogger("tcblran_jax").info("wrote %s", out_dir)
 
 

@@ -153,6 +153,26 @@ def _is_run_folder(folder: str) -> bool:
     return bool(glob.glob(os.path.join(glob.escape(folder), ckpt_lib.CHECKPOINTS, "*", ckpt_lib.DIGEST)))
 
 
+def is_new_and_empty(out_dir: str, since: float) -> bool:
+    """Whether `out_dir` is empty and was made at or after `since` (a `time.time()`): the folder
+    Hydra made for this process's job, not one of the user's."""
+    try:
+        return not os.listdir(out_dir) and os.stat(out_dir).st_ctime >= since
+    except OSError:
+        return False
+
+
+def remove_left_behind(out_dir: str) -> None:
+    """Remove a folder this process made (`is_new_and_empty` when its job started) once its run was
+    refused: the lock the refused run left in it (locks are taken without waiting, so nobody waits
+    on it) and the folder, when nothing else is there; else leave everything as it is."""
+    with contextlib.suppress(OSError):
+        if set(os.listdir(out_dir)) <= {LOCK}:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(os.path.join(out_dir, LOCK))
+            os.rmdir(out_dir)
+
+
 def _lock(folder: str) -> filelock.FileLock:
     """`folder`'s run lock, not yet acquired; acquiring it fails at once when it is held."""
     return filelock.FileLock(os.path.join(folder, LOCK), timeout=0, thread_local=False)

@@ -78,28 +78,29 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
         raise config_lib.ConfigError(f"{err} (system={s.name}, system.x0={list(s.x0)})") from None
 
 
-def file_evaluation(cfg: config_lib.Config) -> config_lib.Config:
+def file_evaluation(cfg: config_lib.Config) -> tuple[config_lib.Config, list[str]]:
     """A data file's run evaluates on something: a file without test arrays holds out its last
     episode (`data.split=validation`) where it has two or more, and a held-out episode shorter
-    than `data.eval_steps` is evaluated whole. Each change is logged and is in the recorded config
-    (so in the fingerprint). The file is read here and again by `build_dataset`: its arrays on the
-    host twice for a moment, nothing on the device."""
-    d = cfg.data
+    than `data.eval_steps` is evaluated whole. Returns the config (the changes are in it, so in
+    the fingerprint) and a line saying each change, for the log once the run owns its folder.
+    The file is read here and again by `build_dataset`: its arrays on the host twice for a moment."""
+    d, notes = cfg.data, []
     if cfg.system.name != "from_file":
-        return cfg
+        return cfg, notes
     ep = episodes_lib.load_episodes(d.path, min_samples=max(cfg.model.k_m, cfg.model.k_tm) + 1)
     split, steps = d.split, d.eval_steps
     if split == Split.test and not ep.test and len(ep.ys) >= 2:
-        log.info("the data file has no test arrays: its last episode (%s) is held out to evaluate the model "
-                 "(data.split=validation)", ep.names[-1])
+        notes.append(f"the data file has no test arrays: its last episode ({ep.names[-1]}) is held out to evaluate "
+                     f"the model (data.split=validation)")
         split = Split.validation
     if split == Split.validation and len(ep.ys) >= 2 and ep.ys[-1].shape[0] < steps:
-        log.info("data.eval_steps=%d is longer than the held-out episode (%s, %d samples): it is evaluated whole "
-                 "(data.eval_steps=%d)", steps, ep.names[-1], ep.ys[-1].shape[0], ep.ys[-1].shape[0])
-        steps = ep.ys[-1].shape[0]
+        length = ep.ys[-1].shape[0]
+        notes.append(f"data.eval_steps={steps} is longer than the held-out episode ({ep.names[-1]}, {length} samples): "
+                     f"it is evaluated whole (data.eval_steps={length})")
+        steps = length
     if (split, steps) == (d.split, d.eval_steps):
-        return cfg
-    return dataclasses.replace(cfg, data=dataclasses.replace(d, split=split, eval_steps=steps))
+        return cfg, notes
+    return dataclasses.replace(cfg, data=dataclasses.replace(d, split=split, eval_steps=steps)), notes
 
 
 def model_spec(cfg: config_lib.Config, dataset: data_lib.Dataset) -> model_lib.ModelSpec:
@@ -291,17 +292,17 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures=None, start
     run's, before the run's first write (experiments.run writes Hydra's record there). A refused
     run changes nothing in the folder.
     """
-    cfg = file_evaluation(config_lib.validate(config_lib.to_config(cfg)))
+    cfg, notes = file_evaluation(config_lib.validate(config_lib.to_config(cfg)))
     folder_lib.prepare(out_dir)
     digest = data_digest(cfg)
     claim = folder_claim(cfg, out_dir, digest, own)
     claim.check()  # and again under the lock: a folder refused outright does not even get a lock file
     with folder_lib.owned(out_dir):
-        return _train_and_evaluate(cfg, out_dir, digest, claim, figures, started, on_claim)
+        return _train_and_evaluate(cfg, out_dir, digest, claim, figures, started, on_claim, notes)
 
 
 def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None, claim: claim_lib.Claim, figures,
-                        started: float | None, on_claim) -> dict:
+                        started: float | None, on_claim, notes: list[str]) -> dict:
     clock = trainer_lib.PhaseClock()
     if started is not None:
         clock.seconds["startup"] = time.perf_counter() - started
@@ -319,6 +320,8 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
     takeover.apply()  # every refusal is behind: the folder is this run's
     if on_claim is not None:
         on_claim(out_dir)
+    for note in notes:  # logged once the folder is this run's (its job log opens at the first line)
+        log.info(note)
     ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), config_text(cfg, dataset))
     ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, trainer_lib.CHECKPOINTS))
     try:  # the last checkpoint is written while the run is evaluated, and on disk before its results

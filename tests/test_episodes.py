@@ -418,5 +418,5 @@ def test_a_file_without_test_arrays_is_evaluated_on_its_last_episode_and_config_
 
     system = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["system"]
     assert system == {"name": "from_file", "n_train": None, "dt": 0.05, "episodes": 2, "obs_dim": 2, "input_dim": 1}
-    again = run_lib.file_evaluation(config_lib.validate(cfg))  # the same command is the same run (resumable)
+    again, _ = run_lib.file_evaluation(config_lib.validate(cfg))  # the same command is the same run (resumable)
     assert run_lib.fingerprint(again, run_lib.data_digest(again)) == results["fingerprint"]

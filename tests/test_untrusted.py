@@ -630,3 +630,31 @@ def test_a_finished_run_is_extended_to_more_epochs_as_a_run_trained_that_long(fi
     assert (out / "metrics.jsonl").read_text() == (tmp_path / "whole" / "metrics.jsonl").read_text()
     with pytest.raises(ConfigError, match="another config"):  # shorter, or another setting: not an extension
         run_lib.train_and_evaluate(tiny(train={"epochs": 20, "lr": 0.02}, run={"extend": True}), str(out))
+
+
+def test_a_refused_run_removes_the_folder_hydra_made_for_it_and_nothing_of_the_users(tmp_path):
+    import time
+
+    from tests.helpers import SMALL, cli
+
+    users = tmp_path / "users_empty_folder"
+    users.mkdir()
+    time.sleep(0.05)
+    since = time.time()
+    assert not folder_lib.is_new_and_empty(str(users), since)  # made before the process: the user's
+    time.sleep(0.05)  # beyond the file system's clock granularity
+    made = tmp_path / "made"
+    made.mkdir()
+    assert folder_lib.is_new_and_empty(str(made), since)
+    (made / folder_lib.LOCK).write_text("")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / folder_lib.LOCK).write_text("")
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    folder_lib.remove_left_behind(str(made))
+    folder_lib.remove_left_behind(str(tmp_path / "other"))  # something else in it: left as it is
+    assert not made.exists() and (tmp_path / "other" / "notes.txt").read_text() == "mine"
+    assert (tmp_path / "other" / folder_lib.LOCK).exists()
+    fresh = tmp_path / "outputs" / "run"  # through the command: a refusal after the lock is taken
+    proc = cli("experiments.run", "system._target_=nosuchmod.make_system", f"hydra.run.dir={fresh}", *SMALL)
+    assert proc.returncode == 2 and "nosuchmod" in proc.stderr
+    assert not fresh.exists() and users.is_dir()

@@ -44,3 +44,11 @@ def test_docs_are_self_contained():
         text = path.read_text(encoding="utf-8")
         for word in FORBIDDEN:
             assert word not in text, f"{path.relative_to(ROOT)} mentions {word!r}"
+
+
+def test_the_repository_stays_small_and_how_to_is_apart_from_findings():
+    results = sum(p.stat().st_size for p in (ROOT / "results").rglob("*") if p.is_file())
+    assert results < 5_000_000, f"results/ holds {results} bytes; keep per-step series out of it (under 5 MB)"
+    how_to, findings = (DOCS / "control.md").read_text(), (DOCS / "control_study.md").read_text()
+    assert len(how_to.encode()) < 20_000 and "(control_study.md)" in how_to  # the how-to points at the findings
+    assert how_to.count("\n|") < 40 <= findings.count("\n|")  # the study's tables live in the findings page

@@ -178,13 +178,20 @@ def same_run(cfg: config_lib.Config, digest: str | None, record: dict) -> bool:
     """
     if record["fingerprint"] == fingerprint(cfg, digest):
         return True
+    before = _completed(record, digest)
+    return before is not None and before == config_lib.recorded(cfg)
+
+
+def _completed(record: dict, digest: str | None) -> dict | None:
+    """A run `record`'s recorded config completed with today's defaults, where it hashes to the
+    record's fingerprint on data `digest` (the project wrote it, on this data); else None."""
     old = record.get("config")
-    if not isinstance(old, dict) or _hash(old, digest) != record["fingerprint"]:
-        return False
+    if not isinstance(old, dict) or _hash(old, digest) != record.get("fingerprint"):
+        return None
     try:
-        return config_lib.recorded(config_lib.from_record(old)) == config_lib.recorded(cfg)
+        return config_lib.recorded(config_lib.from_record(old))
     except (config_lib.ConfigError, ValueError, TypeError):
-        return False
+        return None
 
 
 LENGTH = ("epochs", "steps")  # the train fields `run.extend` may lengthen
@@ -194,12 +201,8 @@ def continues(cfg: config_lib.Config, digest: str | None, record: dict) -> bool:
     """Whether a run's `record` is `cfg`'s but trained shorter (`run.extend`): its recorded config
     (hashing to its fingerprint on the same data) differs from `cfg`'s only in `train.epochs` or
     `train.steps`, each at most `cfg`'s."""
-    old = record.get("config")
-    if not isinstance(old, dict) or _hash(old, digest) != record.get("fingerprint"):
-        return False
-    try:
-        before, now = config_lib.recorded(config_lib.from_record(old)), config_lib.recorded(cfg)
-    except (config_lib.ConfigError, ValueError, TypeError):
+    before, now = _completed(record, digest), config_lib.recorded(cfg)
+    if before is None:
         return False
     lengths = [(before["train"].pop(k), now["train"].pop(k)) for k in LENGTH]
     shorter = all(a == b or (a is not None and b is not None and a <= b) for a, b in lengths)

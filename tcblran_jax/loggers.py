@@ -125,13 +125,17 @@ WRITERS = {"csv": CSVWriter, "tensorboard": TensorBoardWriter, "wandb": WandbWri
 PACKAGES = {"tensorboard": "tensorboardX", "wandb": "wandb"}  # what each writer imports
 
 
+def _named(names) -> list[str]:
+    """`run.loggers` by name: a `choices.Logger` by its value."""
+    return [str(getattr(name, "value", name)) for name in names]
+
+
 def open_writers(names, out_dir: str, previous_rows: list[dict], config: dict | None = None,
                  wandb_mode: str = "offline") -> list:
     """The writers named in `run.loggers` (besides the always-written jsonl); a missing package is a
     `ConfigError`. W&B gets the recorded `config` and runs in `wandb_mode`."""
     writers = []
-    for name in names:
-        name = str(getattr(name, "value", name))  # a `choices.Logger` by its value
+    for name in _named(names):
         if name == "jsonl":
             continue
         try:
@@ -147,7 +151,7 @@ def open_writers(names, out_dir: str, previous_rows: list[dict], config: dict | 
 def log_results(names, out_dir: str, results: dict, config: dict | None = None, wandb_mode: str = "offline") -> None:
     """The finished run's headline numbers (`final_metrics`) into the W&B run's summary, where W&B is
     one of `names`; a failure is a warning (the run's own files are written already)."""
-    if "wandb" not in {str(getattr(n, "value", n)) for n in names}:
+    if "wandb" not in _named(names):
         return
     try:
         run = _wandb_run(out_dir, config, wandb_mode)

@@ -2,7 +2,7 @@
 
 `python -m experiments.benchmark [quick=true] [json=PATH]` runs `run` and `write`. The parts live
 beside it: `chunk` (step times), `real_loop` (the real run and the default run's start-up),
-`grid`, `memory`, `pytorch`, `loop_profile` (a `jax.profiler` trace of the real loop) and `targets` (issue
+`grid`, `memory`, `scale` (memory and step time against the data's size), `pytorch`, `loop_profile` (a `jax.profiler` trace of the real loop) and `targets` (issue
 15's). Every number comes from the real code paths: settings composed from `conf/` by Hydra, data from `run_lib.build_dataset`,
 the compiled `train.run_chunk` placed and configured as `trainer.train` does (`trainer.plan`,
 `trainer.device_windows`), and `run_lib.train_and_evaluate` itself, with the trainer's own phase
@@ -25,6 +25,7 @@ from tcblran_bench.memory import memory_subprocess
 from tcblran_bench.loop_profile import profile_config, profiled_run
 from tcblran_bench.pytorch import torch_reference, torch_step
 from tcblran_bench.real_loop import real_run, startup_probe
+from tcblran_bench.scale import measure_scale
 from tcblran_bench.report import format_report
 from tcblran_bench.settings import QUICK, SETTINGS, Plan, compose, prepare
 from tcblran_bench.targets import check_targets
@@ -32,7 +33,7 @@ from tcblran_jax import trainer as trainer_lib
 from tcblran_jax.cli import ToolRun, check_choices, check_counts
 from tcblran_jax.config import ConfigError
 
-PARTS = ("real", "profile", "grid", "memory", "startup")  # what skip=[...] may leave out
+PARTS = ("steps", "real", "profile", "grid", "memory", "startup", "scale")  # what skip=[...] may leave out
 
 
 @dataclasses.dataclass
@@ -47,6 +48,8 @@ class BenchmarkConfig:
     min_steps: Optional[int] = None  # timed steps per measurement at least (default 200)
     min_calls: Optional[int] = None  # timed calls per measurement at least (default 5)
     real_epochs: Optional[int] = None  # epochs of the real-loop run (default: the config's)
+    scale_samples: Optional[list[int]] = None  # training samples of the scale table's rows (default 1e4 .. 1e7)
+    scale_seeds: Optional[list[int]] = None  # seed counts of the scale table (default 1, 10)
     json: Optional[str] = None  # also write every number to this path
     measure_grid: bool = False  # also run and time experiments.reproduce (long)
     skip: list[str] = dataclasses.field(default_factory=list)  # parts to leave out, of PARTS
@@ -61,6 +64,9 @@ def check(cfg) -> None:
     check_choices(cfg, {"settings": SETTINGS, "batching": ("vmap", "map"), "skip": PARTS}, may_be_empty=("skip",))
     if cfg.seeds is not None and not (cfg.seeds and min(cfg.seeds) >= 1):
         raise ConfigError(f"seeds={list(cfg.seeds)}: positive seed counts, e.g. [1,2,5,10,20]")
+    for name, example in (("scale_samples", "[10000,1000000]"), ("scale_seeds", "[1,10]")):
+        if cfg[name] is not None and not (cfg[name] and min(cfg[name]) >= 1):
+            raise ConfigError(f"{name}={list(cfg[name])}: positive counts, e.g. {example}")
     check_counts(cfg, ("chunk_epochs", "min_steps", "min_calls", "real_epochs"))
 
 
@@ -70,6 +76,8 @@ def make_plan(cfg) -> Plan:
     given = {
         "seeds": tuple(cfg.seeds) if cfg.seeds else None,
         "batchings": tuple(cfg.batching) if cfg.batching else None,
+        "scale_samples": tuple(cfg.scale_samples) if cfg.scale_samples else None,
+        "scale_seeds": tuple(cfg.scale_seeds) if cfg.scale_seeds else None,
         **{k: cfg[k] for k in ("chunk_epochs", "min_steps", "min_calls", "real_epochs")},
     }
     return dataclasses.replace(plan, **{k: v for k, v in given.items() if v is not None})
@@ -99,8 +107,9 @@ def run(cmd) -> dict:
         results["settings"][name] = {"overrides": list(SETTINGS[name]), "seeds": cfg.train.seeds,
                                      "epochs": trainer_lib.num_epochs(cfg, settings[name].step_cfg.num_blocks),
                                      "shape": shape_key(settings[name].step_cfg)}
-        with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, one program vs a loop"):
-            results["steps"][name] = measure_steps(settings[name], plan)
+        if "steps" not in skip:
+            with stage(results, f"{name}/steps", f"step times for S = {list(plan.seeds)}, one program vs a loop"):
+                results["steps"][name] = measure_steps(settings[name], plan)
         if name == "pendulum" and cmd.torch_python:  # right after the JAX steps: the machine's speed drifts
             with stage(results, "torch", f"the PyTorch step in {cmd.torch_python}"):
                 results["torch"] = torch_step(cmd.torch_python, settings[name], cfg.train.seeds)
@@ -112,7 +121,7 @@ def run(cmd) -> dict:
         if "profile" not in skip:
             with stage(results, f"{name}/profile", f"the real loop under jax.profiler, {plan.profile_epochs} epochs"):
                 results["profile"][name] = profiled_run(profile_config(settings[name].cfg, plan.profile_epochs))
-    if "grid" not in skip:
+    if not {"grid", "steps"} & skip:  # the projection reads the step times
         with stage(results, "grid", "data, evaluation and peers of every cell"):
             results["grid"] = project_grid(step_classes(settings, results["steps"], results["real"]), cmd.overrides)
     if cmd.measure_grid:
@@ -121,6 +130,10 @@ def run(cmd) -> dict:
     if "memory" not in skip:
         with stage(results, "memory", f"vdp, {plan.memory_seeds} seeds, in a subprocess"):
             results["memory"] = memory_subprocess("vdp", plan.memory_seeds, plan.chunk_epochs, cmd.overrides)
+    if "scale" not in skip:
+        with stage(results, "scale", f"{list(plan.scale_samples)} samples x {list(plan.scale_seeds)} seeds, a "
+                                     "subprocess each"):
+            results["scale"] = measure_scale(plan, cmd.overrides)
     if "startup" not in skip:
         with stage(results, "startup", "the default run, cold and from the persistent cache, in subprocesses"):
             results["startup"] = startup_probe(cmd.overrides)

@@ -95,7 +95,7 @@ def format_report(results: dict) -> str:
         [[n, d["first_s"], d["second_s"]] for n, d in results["data"].items()]))
     if results.get("profile"):
         parts.append(profile_table(results["profile"], results["real"]))
-    optional = {"grid": grid_table, "grid_measured": measured_grid_line, "memory": memory_line,
+    optional = {"grid": grid_table, "grid_measured": measured_grid_line, "memory": memory_line, "scale": scale_table,
                 "startup": startup_table, "torch": torch_line}
     parts += [write(results[part]) for part, write in optional.items() if results.get(part)]  # parts run on request
     note = f"overrides {results['overrides']} in effect: not the paper settings\n\n" if results["overrides"] else ""
@@ -152,4 +152,18 @@ def torch_line(torch: dict) -> str:
     if "reference" in torch:
         ref = torch["reference"]
         text += "; the reference script: " + ", ".join(f"{k} {v:.2f}" for k, v in ref.items() if k.endswith("_ms"))
+    return text
+
+
+def scale_table(scale: dict) -> str:
+    """Peak memory and ms/step against the training samples (`tcblran_bench.scale`), and the line fitted to them."""
+    rows = [[r["samples"], r["seeds"], r.get("error", "")] if "error" in r else
+            [r["samples"], r["seeds"], f"streamed, {r['parts']} parts of {fmt(r['budget_mb'] / 2)} MB" if r["parts"]
+             else "resident", r["data_mb"], r["series_mb"], r["peak_rss_mb"], r["ms_per_step"], r["steps_timed"]]
+            for r in scale["rows"]]
+    text = "### scale (`tcblran_bench.scale`)\n\n" + md_table(
+        ["samples", "seeds", "data", "float64 as read MB", "series MB", "peak RSS MB", "ms/step", "steps timed"], rows)
+    if scale.get("bytes_per_sample"):
+        text += (f"\n\npeak RSS ~ {fmt(scale['base_mb'])} MB + {fmt(scale['bytes_per_sample'])} bytes x samples "
+                 f"({scale['channels']} channels, 1 seed, resident)")
     return text

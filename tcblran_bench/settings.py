@@ -34,9 +34,14 @@ class Plan:
     real_epochs: int | None = None  # None: the config's training length
     memory_seeds: int = 20
     profile_epochs: int = 150  # epochs of the traced run (three chunks, a checkpoint written during the third)
+    scale_samples: tuple[int, ...] = (10**4, 10**5, 10**6, 10**7)  # training samples of the scale table's rows
+    scale_seeds: tuple[int, ...] = (1, 10)
+    scale_steps: int = 256  # timed steps per resident row
+    scale_budget_mb: float = 32.0  # train.data_budget_mb of the streamed rows (the two largest sizes)
 
 
-QUICK = Plan(seeds=(1, 2, 10), chunk_epochs=10, min_steps=40, min_calls=3, real_epochs=100, profile_epochs=20)
+QUICK = Plan(seeds=(1, 2, 10), chunk_epochs=10, min_steps=40, min_calls=3, real_epochs=100, profile_epochs=20,
+             scale_samples=(10**4, 10**5), scale_seeds=(1, 2), scale_steps=32, scale_budget_mb=1.0)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -111,6 +111,7 @@ class TrainConfig:
     grad_clip: float = 0.05
     ema_decay: float = 0.0  # evaluate a moving average of the parameters with this decay per step (0: off, the paper)
     early_stopping: bool = False  # keep the epoch of lowest validation error on held-out trajectories (docs/method.md)
+    data_budget_mb: Optional[float] = None  # device MB for the training data; over it, stream episodes (docs/usage.md)
     optimizer: dict[str, Any] = field(default_factory=lambda: _piece("optimizer"))  # tcblran_jax.pieces.optimizers
 
 
@@ -280,6 +281,7 @@ def _validate_train(t: TrainConfig) -> None:
     _need(t.grad_clip > 0, f"train.grad_clip={t.grad_clip} must be > 0")
     _need(0 <= t.ema_decay < 1, f"train.ema_decay={t.ema_decay} must be in [0, 1)")
     _need(t.batch_size >= 1, f"train.batch_size={t.batch_size} must be >= 1")
+    _need(t.data_budget_mb is None or t.data_budget_mb > 0, f"train.data_budget_mb={t.data_budget_mb} must be > 0 or null")
     _need(list(t.decay_epochs) == sorted(set(t.decay_epochs)),
           f"train.decay_epochs={list(t.decay_epochs)} must be strictly increasing")
     _need(all(e >= 0 for e in t.decay_epochs), f"train.decay_epochs={list(t.decay_epochs)} must be >= 0")
@@ -349,17 +351,16 @@ def _training_parts(cfg: Config) -> list[limits.Part]:
 
 
 def _data_parts(cfg: Config) -> list[limits.Part]:
-    """The training windows (where `system.n_train` gives their length) and, for a simulated system,
+    """The training data (where `system.n_train` gives its length) and, for a simulated system,
     its trajectories and the evaluation set with every seed's predictions."""
     s, d, m, t, n = cfg.system, cfg.data, cfg.model, cfg.train, _channels(cfg)
-    horizon = max(m.k_m, m.k_tm)
     parts = []
     if s.n_train is not None:
         parts.append(limits.Part(
-            f"the training windows (data.train_trajectories={d.train_trajectories} x system.n_train={s.n_train} x "
-            f"{horizon + 1} steps x {n} channels)",
-            limits.windows_bytes(d.train_trajectories * s.n_train, horizon, n, 1),
-            "lower system.n_train or model.k_m / model.k_tm"))
+            f"the training data (data.train_trajectories={d.train_trajectories} x system.n_train={s.n_train} x "
+            f"{n} channels)",
+            limits.series_bytes(d.train_trajectories * s.n_train, n, 1),
+            "lower system.n_train or data.train_trajectories"))
     if s.name == "from_file":
         return parts
     state_dim, extra = len(s.x0), d.train_trajectories - 1

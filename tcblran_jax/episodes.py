@@ -233,13 +233,12 @@ def _evaluation_set(ep: Episodes, split: str, eval_steps: int, path: str):
     return ep._replace(ys=ep.ys[:-1], us=ep.us[:-1], names=ep.names[:-1]), eval_y, eval_u
 
 
-def _check_windows_memory(train: list, min_samples: int) -> None:
-    """Refuse training episodes whose windows of `min_samples` samples (a run's horizon + 1) cannot
-    fit the memory budget: a file's channels and length are known only once it is read."""
+def _check_data_memory(train: list) -> None:
+    """Refuse training episodes that cannot fit the memory budget: a file's channels and length are
+    known only once it is read."""
     samples, (n, m) = sum(y.shape[0] for y, _ in train), (train[0][0].shape[1], train[0][1].shape[1])
-    part = limits.Part(f"the training windows ({samples} samples of data.path x {min_samples} steps x {n + m} channels)",
-                       limits.windows_bytes(samples, min_samples - 1, n, m),
-                       "lower system.n_train or model.k_m / model.k_tm")
+    part = limits.Part(f"the training data ({samples} samples of data.path x {n + m} channels)",
+                       limits.series_bytes(samples, n, m), "lower system.n_train or use fewer episodes")
     limits.check_memory([part], "this run", DataError)
 
 
@@ -272,7 +271,7 @@ def file_dataset(
             raise DataError(f"train.early_stopping=true holds out the last training episode, and data.path={path!r} "
                             f"gives {len(train)}: give 2 or more training episodes, or train.early_stopping=false")
         train, held = train[:-1], train[-1:]
-    _check_windows_memory(train, min_samples)
+    _check_data_memory(train)
     info = {"system": "from_file", "path": os.path.abspath(path), "snr_db": snr_db, "split": str(split),
             "episodes": len(train), "noise_variance": variance}
     if split == "validation":

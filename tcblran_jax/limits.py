@@ -108,9 +108,10 @@ def activation_bytes(seeds: int, batch: int, k_m: int, horizon: int, hidden: int
     return FLOAT32 * seeds * batch * ((k_m + 2) * depth * hidden + (horizon + 1) * latent)
 
 
-def windows_bytes(samples: int, horizon: int, obs_dim: int, input_dim: int) -> int:
-    """The training windows of `samples` start indices: float64 on the host, float32 on the device, and the mask."""
-    return samples * (horizon + 1) * ((obs_dim + input_dim) * (FLOAT64 + FLOAT32) + 2)
+def series_bytes(samples: int, obs_dim: int, input_dim: int) -> int:
+    """The training trajectories of `samples` samples: float64 as read, their float32 `windows.Series`
+    and its two int32 indices per window (the windows are gathered from it in the step, never stored)."""
+    return samples * ((obs_dim + input_dim) * (FLOAT64 + FLOAT32) + 2 * 4)
 
 
 def simulation_bytes(num_samples: int, state_dim: int, input_dim: int, lift_dim: int) -> int:

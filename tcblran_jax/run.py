@@ -32,6 +32,7 @@ from tcblran_jax import loggers as loggers_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
 from tcblran_jax import pieces
+from tcblran_jax import streaming
 from tcblran_jax import systems as systems_lib
 from tcblran_jax import train as train_lib
 from tcblran_jax import trainer as trainer_lib
@@ -143,6 +144,7 @@ def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset,
     n_train = min(lengths)
     where = "the data" if len(set(lengths)) == 1 else "the shortest training episode"
     config_lib.check_window(cfg, n_train, f"the {n_train} training samples of {where}")
+    streaming.group_episodes(dataset.train_trajectories, cfg.train.batch_size, cfg.train.data_budget_mb)  # refuses
     blocks = sum(windows_lib.num_blocks(y.shape[0], cfg.train.batch_size) for y, _ in dataset.train_trajectories)
     try:
         method = pieces.build(cfg.train.optimizer, pieces.Optimizer, "train.optimizer", trusted=True)

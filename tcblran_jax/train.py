@@ -280,21 +280,35 @@ def run_chunk(state, windows, first_epoch, hyper, stop=None, *, cfg: StepConfig,
     """`run_epochs_seeds` as one jitted program: `cfg` static (a `compile_key`), `hyper` traced;
     `stop` the held-out windows of early stopping (None: none)."""
 
-    def local(state, windows, first_epoch, hyper, *held):
-        fn = functools.partial(run_epochs, cfg=with_hyperparameters(cfg, hyper), num_epochs=num_epochs,
-                               stop=held[0] if held else None)
+    def one(state, windows, first_epoch, hyper, *held):
+        return run_epochs(state, windows, first_epoch, cfg=with_hyperparameters(cfg, hyper), num_epochs=num_epochs,
+                          stop=held[0] if held else None)
+
+    held = () if stop is None else (stop,)
+    return seedwise(one, (state,), (windows, first_epoch, hyper, *held), mesh=mesh, batching=batching)
+
+
+def seedwise(fn, seeded: tuple, shared: tuple, *, mesh: Mesh | None, batching: str):
+    """`fn(*one_seed_of(seeded), *shared)` for every seed along the leading axis of `seeded`.
+
+    The seed axis is split across `mesh` (one shard of seeds per device); on each device the local
+    seeds are batched by `vmap`, or run one after another by `lax.map` (`batching="map"`). Every
+    output has the seed axis first.
+    """
+
+    def local(*args):
+        mine, common = args[:len(seeded)], args[len(seeded):]
         if batching == "vmap":
-            return jax.vmap(fn, in_axes=(0, None, None))(state, windows, first_epoch)
+            return jax.vmap(fn, in_axes=(0,) * len(mine) + (None,) * len(common))(*args)
         if batching == "map":
-            return jax.lax.map(lambda st: fn(st, windows, first_epoch), state)
+            return jax.lax.map(lambda one: fn(*one, *common), mine)
         raise ValueError(f"batching={batching!r}; allowed: ['vmap', 'map']")
 
-    args = (state, windows, first_epoch, hyper) + (() if stop is None else (stop,))
     if mesh is None or mesh.size == 1:
-        return local(*args)
-    seeds, shared = PartitionSpec("seeds"), PartitionSpec()
-    return jax.shard_map(local, mesh=mesh, in_specs=(seeds,) + (shared,) * (len(args) - 1), out_specs=(seeds, seeds))(
-        *args)
+        return local(*seeded, *shared)
+    seeds = PartitionSpec("seeds")
+    return jax.shard_map(local, mesh=mesh, in_specs=(seeds,) * len(seeded) + (PartitionSpec(),) * len(shared),
+                         out_specs=seeds)(*seeded, *shared)
 
 
 def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig, start: Start = Start()) -> TrainState:

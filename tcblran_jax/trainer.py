@@ -22,6 +22,7 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import devices as devices_lib
 from tcblran_jax import failures
 from tcblran_jax import loggers as loggers_lib
+from tcblran_jax import streaming
 from tcblran_jax import train as train_lib
 from tcblran_jax import windows as windows_lib
 from tcblran_jax.data import Dataset
@@ -96,9 +97,48 @@ def plan(cfg: config_lib.Config, step_cfg: train_lib.StepConfig, fingerprint: st
 
 def device_windows(dataset: Dataset, plan: Plan) -> windows_lib.Series:
     """The scaled training trajectories and their windows' starts (`windows.Series`: each batch is
-    gathered from them in the step), float32, replicated over the seed mesh."""
-    series = windows_lib.dataset_series(dataset, plan.step_cfg.batch_size)
-    return devices_lib.replicate(train_lib.series_to_device(series), plan.mesh)
+    gathered from them in the step), float32, replicated over the seed mesh straight from the host
+    arrays (no default-device copy first)."""
+    return devices_lib.replicate(windows_lib.dataset_series(dataset, plan.step_cfg.batch_size), plan.mesh)
+
+
+def training_data(cfg: config_lib.Config, dataset: Dataset, plan: Plan):
+    """The training trajectories for the chunks: on the device (`device_windows`), or in host parts
+    streamed to it where they need more than `train.data_budget_mb` (`streaming.Parts`)."""
+    parts = streaming.dataset_parts(dataset, plan.step_cfg.batch_size, cfg.train.data_budget_mb)
+    if parts is None:
+        return device_windows(dataset, plan)
+    log.info("streaming the training data in %d parts of whole episodes (train.data_budget_mb=%g)",
+             len(parts.series), cfg.train.data_budget_mb)
+    return parts
+
+
+class ResidentChunks:
+    """Chunks of epochs on device-resident data (`device_windows`): one compiled `train.run_chunk`
+    per chunk length `n` (at most two per run); `(state, first_epoch, n)` -> `(state, metrics (S, n))`."""
+
+    def __init__(self, plan: Plan, data, hyper, stop=None):
+        self.plan, self.data, self.hyper, self.stop, self.programs = plan, data, hyper, stop, {}
+
+    def ready(self, num_epochs: int) -> bool:
+        return num_epochs in self.programs
+
+    def compile(self, state, first_epoch, num_epochs: int) -> None:
+        self.programs[num_epochs] = train_lib.run_chunk.lower(
+            state, self.data, first_epoch, self.hyper, self.stop, cfg=train_lib.compile_key(self.plan.step_cfg),
+            num_epochs=num_epochs, mesh=self.plan.mesh, batching=self.plan.batching).compile()
+
+    def __call__(self, state, first_epoch, num_epochs: int):
+        return self.programs[num_epochs](state, self.data, first_epoch, self.hyper, self.stop)
+
+
+def chunk_runner(cfg: config_lib.Config, plan: Plan, data, stop=None):
+    """What runs the chunks of epochs: `ResidentChunks`, or `streaming.StreamedEpochs` for data in parts."""
+    hyper = train_lib.hyperparameters(plan.step_cfg)
+    if isinstance(data, streaming.Parts):
+        return streaming.StreamedEpochs(data, cfg.train.seed, train_lib.compile_key(plan.step_cfg), plan.mesh,
+                                        plan.batching, hyper, stop)
+    return ResidentChunks(plan, data, hyper, stop)
 
 
 def device_stop_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows | None:
@@ -226,7 +266,7 @@ def checkpoint_due(epoch: int, total: int, run: config_lib.RunConfig, since_last
     return epoch == total or (epoch % run.checkpoint_every == 0 and since_last_s >= run.checkpoint_min_s)
 
 
-def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_path: str, clock: PhaseClock,
+def train_chunks(cfg, plan: Plan, state, data, start: int, ckpts, metrics_path: str, clock: PhaseClock,
                  init: train_lib.Start = train_lib.Start(), stop: windows_lib.Windows | None = None):
     """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`: `(final state, checkpoints written)`.
 
@@ -239,8 +279,7 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
     lines = [json.dumps(row) for row in rows]  # each row serialized once: the file is rewritten per chunk
     writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), rows,
                                        config=plan.recorded_config, wandb_mode=str(cfg.run.wandb_mode))
-    compiled = {}  # chunk length -> executable: one compile per length (at most two per run)
-    key, hyper = train_lib.compile_key(plan.step_cfg), train_lib.hyperparameters(plan.step_cfg)
+    chunks = chunk_runner(cfg, plan, data, stop)
     epoch, saves, last_save, saved_at = start, 0, time.perf_counter(), start
 
     def save():
@@ -252,13 +291,11 @@ def train_chunks(cfg, plan: Plan, state, windows, start: int, ckpts, metrics_pat
         with failures.deferred_stops() as stops:
             while epoch < plan.epochs:
                 n = min(cfg.run.log_every, plan.epochs - epoch)
-                if n not in compiled:
+                if not chunks.ready(n):
                     with clock.phase("compile"):
-                        compiled[n] = train_lib.run_chunk.lower(state, windows, jnp.int32(epoch), hyper, stop, cfg=key,
-                                                                num_epochs=n, mesh=plan.mesh,
-                                                                batching=plan.batching).compile()
+                        chunks.compile(state, jnp.int32(epoch), n)
                 with clock.phase("train"):
-                    state, metrics = jax.block_until_ready(compiled[n](state, windows, jnp.int32(epoch), hyper, stop))
+                    state, metrics = jax.block_until_ready(chunks(state, jnp.int32(epoch), n))
                 chunk_s = clock.last
                 with clock.phase("metrics"):
                     host = {k: np.asarray(v) for k, v in metrics.items()}  # one transfer; no device op after it
@@ -302,7 +339,7 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_li
     clock.seconds.setdefault("train", 0.0)
     with clock.phase("trainer"):
         run_plan = plan(cfg, step_cfg, fingerprint)
-        windows, stop = device_windows(dataset, run_plan), device_stop_windows(dataset, run_plan)
+        data, stop = training_data(cfg, dataset, run_plan), device_stop_windows(dataset, run_plan)
         with clock.phase("init"):
             state = fresh_state(cfg, step_cfg, init, stop)
         with clock.phase("restore"):
@@ -310,7 +347,7 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_li
         if meta is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
             clock.add_trained(meta)
         state = devices_lib.shard_seeds(state, run_plan.mesh)
-        state, saves = train_chunks(cfg, run_plan, state, windows, start, ckpts, os.path.join(out_dir, METRICS), clock,
+        state, saves = train_chunks(cfg, run_plan, state, data, start, ckpts, os.path.join(out_dir, METRICS), clock,
                                     init, stop)
         host_state = jax.tree.map(np.asarray, state)
     info = {"devices": int(run_plan.mesh.size), "steps_per_epoch": step_cfg.num_blocks, "checkpoints": saves}

@@ -68,17 +68,24 @@ class Series(NamedTuple):
 def dataset_series(dataset: Dataset, batch_size: int) -> Series:
     """The scaled training trajectories as one float32 `Series`, windows cut to whole batches (as
     `dataset_windows` cuts them), on the host."""
-    ys, us, starts, ends, offset = [], [], [], [], 0
-    for y, u in dataset.train_trajectories:
-        t = y.shape[0]
-        ys.append(np.asarray(dataset.scaler.scale(y), np.float32))
-        us.append(np.concatenate([np.asarray(u, np.float32), np.zeros((1, u.shape[1]), np.float32)]))
+    return trajectories_series(dataset.train_trajectories, dataset.scaler, batch_size)
+
+
+def trajectories_series(trajectories, scaler, batch_size: int) -> Series:
+    """`(y, u)` trajectories scaled by `scaler`, one after another as a float32 host `Series`
+    (filled in place, one trajectory at a time: no second copy of the data while it is built)."""
+    lengths = [y.shape[0] for y, _ in trajectories]
+    ys = np.empty((sum(lengths), trajectories[0][0].shape[1]), np.float32)
+    us = np.zeros((sum(lengths), trajectories[0][1].shape[1]), np.float32)
+    starts, ends, offset = [], [], 0
+    for (y, u), t in zip(trajectories, lengths):
+        ys[offset:offset + t] = scaler.scale(y)
+        us[offset:offset + t - 1] = u
         keep = num_blocks(t, batch_size) * batch_size
         starts.append(offset + np.arange(keep))
         ends.append(np.full(keep, offset + t))
         offset += t
-    return Series(np.concatenate(ys), np.concatenate(us), np.concatenate(starts).astype(np.int32),
-                  np.concatenate(ends).astype(np.int32))
+    return Series(ys, us, np.concatenate(starts).astype(np.int32), np.concatenate(ends).astype(np.int32))
 
 
 def num_blocks(n_train: int, batch_size: int) -> int:

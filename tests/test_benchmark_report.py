@@ -88,3 +88,18 @@ def test_a_module_beside_the_pytorch_script_shadows_nothing(tmp_path):
     script = tmp_path / "step.py"
     script.write_text("import cProfile, json\nprint(json.dumps({'ok': True}))\n")
     assert torch_reference(sys.executable, str(script)) == {"ok": True}
+
+
+def test_the_scale_table_fits_peak_memory_per_sample():
+    from tcblran_bench.report import scale_table
+    from tcblran_bench.scale import per_sample_bytes
+
+    row = lambda n, seeds=1, parts=0: {"samples": n, "seeds": seeds, "parts": parts, "budget_mb": 32.0, "channels": 65,  # noqa: E731
+                                       "data_mb": 1.0, "series_mb": 0.5, "peak_rss_mb": 300 + 600 * n / 2**20,
+                                       "ms_per_step": 2.0, "steps_timed": 256}
+    rows = [row(10**4), row(10**6), row(10**5, seeds=10), row(10**6, parts=9),
+            {"samples": 10**8, "seeds": 1, "budget_mb": None, "error": "MemoryError"}]
+    fit = per_sample_bytes(rows)  # the one-seed resident rows: on the line 300 MB + 600 bytes x samples
+    assert fit["bytes_per_sample"] == pytest.approx(600) and fit["base_mb"] == pytest.approx(300)
+    text = scale_table({"rows": rows, **fit})
+    assert "streamed, 9 parts of 16 MB" in text and "| 100000000 | 1 | MemoryError |" in text

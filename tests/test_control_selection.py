@@ -31,3 +31,14 @@ def test_the_lowest_geometric_mean_ratio_to_edmdc_is_chosen_and_prediction_break
     assert choice["cells_better_than_edmdc"] == {"a": 1, "b": 1, "c": 1}
     ratios["b"]["paper/pendulum/clean/track"] = math.inf  # a blown-up loop loses
     assert selection.choose(ratios, errors)["chosen"] == "a"
+
+
+def test_the_choice_is_written_as_strict_json_where_a_cell_is_undefined(tmp_path):
+    import json
+
+    summary = _summary({"paper/vdp/clean/track": {"none": 1.0, "edmdc": 0.5, "a": 0.25, "b": None}})
+    (tmp_path / "control_summary.json").write_text(json.dumps(summary))
+    choice, text = selection.write(str(tmp_path), "python -m experiments.control_selection")
+    written = json.loads((tmp_path / "selection.json").read_text())  # strict JSON: no Infinity
+    assert choice["scores"]["b"] == math.inf and written["scores"]["b"] is None and written["chosen"] == "a"
+    assert "Chosen: **a**" in text

@@ -16,7 +16,11 @@ def test_there_are_the_three_tutorials():
     assert {p.stem for p in EXAMPLES} == {"own_data", "own_plant_mpc", "sweep_vs_peers"}
 
 
-@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+SLOW = {"sweep_vs_peers"}  # its sweep and peers are covered by tests/test_sweeps.py and tests/test_peers.py
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW else p for p in EXAMPLES],
+                         ids=lambda p: p.stem)
 def test_a_tutorial_runs_in_an_empty_folder(path, tmp_path):
     env = dict(os.environ, PYTHONPATH=REPO, TCBLRAN_EXAMPLES_QUICK="1")
     env.pop("TCBLRAN_DEBUG", None)

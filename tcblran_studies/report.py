@@ -94,7 +94,8 @@ def _model_cell(r: dict | None) -> str:
 def summary_table(table: dict) -> str:
     """Mean / median error per setting; the model columns add the std of the seed means."""
     peers = sorted({p for e in table.values() for p in e["peers"]})
-    models = [m for m in MODELS if any(m in e["models"] for e in table.values())]
+    found = {m for e in table.values() for m in e["models"]}
+    models = [m for m in MODELS if m in found] + sorted(found - set(MODELS))  # the paper's, then variants
     rows = []
     for key in sorted_settings(table):
         e = table[key]

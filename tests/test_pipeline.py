@@ -148,3 +148,12 @@ def test_data_seed_report_reads_the_grid(grid, tmp_path):
     np.testing.assert_allclose(row["validation"]["none"], np.median(errors[kept]), rtol=1e-6)
     md = (tmp_path / "seeds.md").read_text()
     assert "| pendulum/20db |" in md and "(1 data seed)" in md and "dmdc" in md
+
+
+def test_the_reproduction_table_has_a_column_for_a_variant_beside_the_papers_models():
+    from tcblran_studies.report import summary_table
+
+    row = {"mean": 0.5, "median": 0.4, "seed_mean_std": 0.1, "nonfinite": 0, "diverged_seeds": 0, "seeds": 3}
+    table = {"pendulum/clean": {"models": {"classical_ft": row, "tcblran": row}, "peers": {"edmdc": row}}}
+    header = summary_table(table).splitlines()[0]
+    assert header == "| setting | tcblran | classical_ft | edmdc |"

@@ -62,11 +62,10 @@ class BenchmarkConfig:
 def check(cfg) -> None:
     """Refuse a bad choice in one line."""
     check_choices(cfg, {"settings": SETTINGS, "batching": ("vmap", "map"), "skip": PARTS}, may_be_empty=("skip",))
-    if cfg.seeds is not None and not (cfg.seeds and min(cfg.seeds) >= 1):
-        raise ConfigError(f"seeds={list(cfg.seeds)}: positive seed counts, e.g. [1,2,5,10,20]")
-    for name, example in (("scale_samples", "[10000,1000000]"), ("scale_seeds", "[1,10]")):
+    for name, what, example in (("seeds", "seed counts", "[1,2,5,10,20]"), ("scale_samples", "counts", "[10000,1000000]"),
+                                ("scale_seeds", "counts", "[1,10]")):
         if cfg[name] is not None and not (cfg[name] and min(cfg[name]) >= 1):
-            raise ConfigError(f"{name}={list(cfg[name])}: positive counts, e.g. {example}")
+            raise ConfigError(f"{name}={list(cfg[name])}: positive {what}, e.g. {example}")
     check_counts(cfg, ("chunk_epochs", "min_steps", "min_calls", "real_epochs"))
 
 

@@ -7,9 +7,12 @@ the phases of a training run are timed by the trainer itself (`timing.json`).
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import platform
 import resource
+import subprocess
+import sys
 import time
 
 import jax
@@ -103,3 +106,15 @@ def reset_peak_rss() -> bool:
         return True
     except OSError:
         return False
+
+
+def in_fresh_process(module: str, function: str, args: list, cwd: str):
+    """`tcblran_bench.<module>.<function>(*args)` in a fresh Python (the same XLA_FLAGS), so that its
+    peak RSS is its own; it prints its JSON-able result. `(result, process)`: the result is None
+    where the process failed (its `stderr` and `returncode` say how)."""
+    code = (f"import experiments, json, sys; from tcblran_bench import {module}; "
+            f"print(json.dumps({module}.{function}(*json.loads(sys.argv[1]))))")
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(args)], cwd=cwd, capture_output=True, text=True)
+    if proc.returncode:
+        return None, proc
+    return json.loads(proc.stdout.strip().splitlines()[-1]), proc

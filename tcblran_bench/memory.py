@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
 from tcblran_bench.chunk import call_chunk, compile_chunk, init_host, place
-from tcblran_bench.instruments import reset_peak_rss, rss_mb, status_mb
+from tcblran_bench.instruments import in_fresh_process, reset_peak_rss, rss_mb, status_mb
 from tcblran_bench.settings import REPO, SETTINGS, compose, prepare
 
 
@@ -37,10 +33,5 @@ def memory_probe(name: str, num_seeds: int, num_epochs: int | None, overrides) -
 
 def memory_subprocess(name: str, num_seeds: int, num_epochs: int | None, overrides) -> dict:
     """`memory_probe` in a fresh process (the same XLA_FLAGS), so its peak RSS is its own."""
-    code = ("import experiments, json, sys; from tcblran_bench import memory; "
-            "print(json.dumps(memory.memory_probe(*json.loads(sys.argv[1]))))")
-    args = json.dumps([name, num_seeds, num_epochs, list(overrides)])
-    proc = subprocess.run([sys.executable, "-c", code, args], cwd=REPO, capture_output=True, text=True)
-    if proc.returncode:
-        return {"setting": name, "seeds": num_seeds, "error": proc.stderr[-2000:]}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    result, proc = in_fresh_process("memory", "memory_probe", [name, num_seeds, num_epochs, list(overrides)], REPO)
+    return result if result is not None else {"setting": name, "seeds": num_seeds, "error": proc.stderr[-2000:]}

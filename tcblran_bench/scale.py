@@ -12,16 +12,13 @@ on which batch it trains, so this is the full data's ms/step without a full epoc
 from __future__ import annotations
 
 import dataclasses
-import json
-import subprocess
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tcblran_bench.instruments import status_mb
+from tcblran_bench.instruments import in_fresh_process, status_mb
 from tcblran_bench.settings import REPO, SETTINGS, compose, with_train
 from tcblran_jax import data as data_lib
 from tcblran_jax import devices as devices_lib
@@ -78,15 +75,12 @@ def scale_probe(samples: int, seeds: int, steps: int, budget_mb: float | None = 
 
 
 def scale_subprocess(samples: int, seeds: int, steps: int, budget_mb: float | None = None, overrides=()) -> dict:
-    """`scale_probe` in a fresh process (the same XLA_FLAGS); a failure is a row with its error."""
-    code = ("import experiments, json, sys; from tcblran_bench import scale; "
-            "print(json.dumps(scale.scale_probe(*json.loads(sys.argv[1]))))")
-    args = json.dumps([samples, seeds, steps, budget_mb, list(overrides)])
-    proc = subprocess.run([sys.executable, "-c", code, args], cwd=REPO, capture_output=True, text=True)
-    if proc.returncode:
-        tail = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
-        return {"samples": samples, "seeds": seeds, "budget_mb": budget_mb, "error": tail[-300:]}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    """`scale_probe` in a fresh process (its peak RSS its own); a failure is a row with its error."""
+    result, proc = in_fresh_process("scale", "scale_probe", [samples, seeds, steps, budget_mb, list(overrides)], REPO)
+    if result is not None:
+        return result
+    tail = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+    return {"samples": samples, "seeds": seeds, "budget_mb": budget_mb, "error": tail[-300:]}
 
 
 def measure_scale(plan, overrides=()) -> dict:

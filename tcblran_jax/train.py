@@ -345,11 +345,6 @@ def finalize_seeds(params, data, *, spec: model_lib.ModelSpec):
     return jax.vmap(one)(params)
 
 
-def series_to_device(series: Series) -> Series:
-    """A `Series` as device arrays (float32 data, int32 indices)."""
-    return Series(*(jnp.asarray(a) for a in series))
-
-
 def windows_to_device(windows: Windows, horizon: int) -> Windows:
     """Training windows as float32 device arrays (the mask stays bool)."""
     return Windows(y=jnp.asarray(windows.y, jnp.float32), u=jnp.asarray(windows.u[:, :horizon], jnp.float32),

@@ -22,7 +22,7 @@ def _dataset(lengths=(40, 27, 33)):
 def test_every_gathered_batch_is_the_materialised_one():
     dataset, horizon, batch = _dataset(), 6, 8
     windows = train_lib.windows_to_device(windows_lib.dataset_windows(dataset, horizon, batch), horizon)
-    series = train_lib.series_to_device(windows_lib.dataset_series(dataset, batch))
+    series = jax.device_put(windows_lib.dataset_series(dataset, batch))
     assert series.starts.shape[0] == windows.y.shape[0] == (5 + 3 + 4) * batch
     for block in range(series.starts.shape[0] // batch):
         gathered = series.block(block * batch, batch, horizon)
@@ -41,7 +41,7 @@ def test_training_on_the_series_is_bit_identical_to_training_on_the_windows():
     init, shuffle = train_lib.seed_keys(0, 2)
     state = train_lib.init_seeds(init, shuffle, cfg=cfg)
     windows = train_lib.windows_to_device(windows_lib.dataset_windows(dataset, horizon, batch), horizon)
-    series = train_lib.series_to_device(windows_lib.dataset_series(dataset, batch))
+    series = jax.device_put(windows_lib.dataset_series(dataset, batch))
     copy = lambda st: jax.tree.map(jnp.array, st)  # noqa: E731  (the chunk donates its state)
     a, _ = train_lib.run_epochs_seeds(copy(state), windows, jnp.int32(0), cfg=cfg, num_epochs=3)
     b, _ = train_lib.run_epochs_seeds(copy(state), series, jnp.int32(0), cfg=cfg, num_epochs=3)

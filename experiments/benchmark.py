@@ -11,17 +11,21 @@ Hydra overrides to every setting. All logic lives in `tcblran_bench` (its `bench
 
 import os
 
-os.environ["JAX_COMPILATION_CACHE_DIR"] = ""  # before `experiments` turns the cache on
+os.environ["JAX_COMPILATION_CACHE_DIR"] = ""  # the subprocesses' cache off (they inherit it)
 
 import experiments  # noqa: E402,F401  (host devices, before JAX starts)
 
 import hydra  # noqa: E402
+import jax  # noqa: E402
 from hydra.core.config_store import ConfigStore  # noqa: E402
 
 from tcblran_bench import benchmark  # noqa: E402
 from tcblran_jax.cli import one_line_config_errors, refuse_bad_input  # noqa: E402
 
 ConfigStore.instance().store(name="benchmark_schema", node=benchmark.BenchmarkConfig)
+# `python -m` imports the `experiments` package first, and JAX read the cache's folder from the
+# environment then: this process's cache goes off here, before its first compile.
+jax.config.update("jax_enable_compilation_cache", False)
 
 
 @one_line_config_errors

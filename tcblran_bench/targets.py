@@ -1,8 +1,8 @@
-"""Issue 15's targets, and each one's measured value in the benchmark's results dict."""
+"""The performance issues' targets (15 and 31), and each one's measured value in the benchmark's results dict."""
 
 from __future__ import annotations
 
-TARGETS = {  # issue 15's targets on a 2-core CPU, float32
+TARGETS = {  # issue 15's targets on a 2-core CPU, float32, and issue 31's (the last)
     "startup_cold_s": 12.0,  # the default run (`python -m experiments.run`), wall, empty compilation cache
     "startup_warm_s": 7.0,  # ... with the persistent compilation cache warm
     "real_vs_chunk_pendulum": 1.1,  # the real loop's ms/step (compiles excluded) over the chunk's alone
@@ -10,7 +10,17 @@ TARGETS = {  # issue 15's targets on a 2-core CPU, float32
     "real_vs_torch": 0.5,  # 10 pendulum seeds: the real loop's ms/step over PyTorch's bmm step
     "grid_s": 480.0,  # the full paper grid, wall
     "memory_mb": 2048.0,  # peak host RSS of the 20-seed VdP program
+    "cold_outside_train": 2.5,  # the cold default run's wall outside its train phase, over that phase
 }
+
+
+def cold_outside_train(startup: dict) -> float | None:
+    """The cold default run's seconds outside training (start-up, compiles, files) per second of training."""
+    cold = startup.get("cold")
+    if not cold:
+        return None
+    train_s = cold["timing"]["train_s"]
+    return (cold["wall_s"] - train_s) / train_s
 
 
 def default_rows(results: dict, name: str) -> list[dict]:
@@ -49,6 +59,7 @@ def check_targets(results: dict) -> list[dict]:
         "real_vs_torch": (real_vs_torch(results), "same run"),
         "grid_s": (grid, "measured" if grid_measured else "projected"),
         "memory_mb": (results.get("memory", {}).get("peak_rss_mb"), "whole process, data build included"),
+        "cold_outside_train": (cold_outside_train(startup), "wall of a fresh process over its train phase"),
     }
     return [{"target": k, "limit": TARGETS[k], "value": v, "met": None if v is None else bool(v <= TARGETS[k]),
              "note": note if v is not None else "not measured"} for k, (v, note) in values.items()]

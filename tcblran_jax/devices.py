@@ -33,5 +33,10 @@ def shard_seeds(tree, mesh: Mesh):
     sharding = NamedSharding(mesh, PartitionSpec("seeds"))
     return jax.device_put(tree, sharding)
 
+def seed_sharded(abstract, mesh: Mesh):
+    """Abstract values (shape, dtype) placed as `shard_seeds` places arrays, for compiling ahead of them."""
+    sharding = NamedSharding(mesh, PartitionSpec("seeds"))
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), abstract)
+
 def replicate(tree, mesh: Mesh):
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

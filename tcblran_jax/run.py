@@ -7,8 +7,6 @@ times go to `timing.json`.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
 import os
 import time
@@ -25,8 +23,8 @@ from tcblran_jax import data as data_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import failures
-from tcblran_jax import files as files_lib
 from tcblran_jax import folder as folder_lib
+from tcblran_jax import identity
 from tcblran_jax import loading as loading_lib
 from tcblran_jax import loggers as loggers_lib
 from tcblran_jax import losses as losses_lib
@@ -155,68 +153,6 @@ def step_config(cfg: config_lib.Config, dataset: data_lib.Dataset,
                        decay_epochs=tuple(cfg.train.decay_epochs), method=method)
 
 
-def data_digest(cfg: config_lib.Config) -> str | None:
-    """The SHA-256 of a from_file run's data file (the config names only its path); None otherwise."""
-    return files_lib.file_digest(cfg.data.path) if cfg.system.name == "from_file" else None
-
-
-def fingerprint(cfg: config_lib.Config, digest: str | None = None) -> str:
-    """A hash of what the numbers depend on: the recorded config (not `run`) and the data file's digest."""
-    return _hash(config_lib.recorded(cfg), digest)
-
-
-def _hash(recorded: dict, digest: str | None) -> str:
-    text = json.dumps(recorded, sort_keys=True) + ("" if digest is None else digest)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def same_run(cfg: config_lib.Config, digest: str | None, record: dict) -> bool:
-    """Whether a run's `record` (its `fingerprint` and recorded `config`) is `cfg`'s on the same data.
-
-    A run made before some config fields existed recorded a config without them, so its
-    fingerprint differs. It is still this run when its recorded config, completed with today's
-    defaults, is `cfg`'s, and still hashes to its fingerprint with today's data digest (the data
-    file is unchanged). This holds because a new field's default keeps the earlier behaviour.
-    """
-    if record["fingerprint"] == fingerprint(cfg, digest):
-        return True
-    before = _completed(record, digest)
-    return before is not None and before == config_lib.recorded(cfg)
-
-
-def _completed(record: dict, digest: str | None) -> dict | None:
-    """A run `record`'s recorded config completed with today's defaults, where it hashes to the
-    record's fingerprint on data `digest` (the project wrote it, on this data); else None."""
-    old = record.get("config")
-    if not isinstance(old, dict) or _hash(old, digest) != record.get("fingerprint"):
-        return None
-    try:
-        return config_lib.recorded(config_lib.from_record(old))
-    except (config_lib.ConfigError, ValueError, TypeError):
-        return None
-
-
-LENGTH = ("epochs", "steps")  # the train fields `run.extend` may lengthen
-
-
-def continues(cfg: config_lib.Config, digest: str | None, record: dict) -> bool:
-    """Whether a run's `record` is `cfg`'s but trained shorter (`run.extend`): its recorded config
-    (hashing to its fingerprint on the same data) differs from `cfg`'s only in `train.epochs` or
-    `train.steps`, each at most `cfg`'s."""
-    before, now = _completed(record, digest), config_lib.recorded(cfg)
-    if before is None:
-        return False
-    lengths = [(before["train"].pop(k), now["train"].pop(k)) for k in LENGTH]
-    shorter = all(a == b or (a is not None and b is not None and a <= b) for a, b in lengths)
-    return before == now and shorter
-
-
-def accepts(cfg: config_lib.Config, digest: str | None):
-    """The test of whether a run or checkpoint `record` is one this run continues: `cfg`'s own
-    (`same_run`), or with `run.extend` a shorter one of it (`continues`)."""
-    return lambda record: same_run(cfg, digest, record) or (cfg.run.extend and continues(cfg, digest, record))
-
-
 SIMULATOR_ONLY = ("num_samples", "x0", "u_max", "hold", "signal", "lift_dim")  # no data file has them
 
 
@@ -269,21 +205,12 @@ def writes(cfg: config_lib.Config, own: tuple[str, ...] = ()) -> tuple[str, ...]
     return (*RUN_FILES, *(LOGGER_OUTPUTS[name] for name in cfg.run.loggers if name in LOGGER_OUTPUTS), *own)
 
 
-def written_by_project(record) -> bool:
-    """Whether a results `record` is one this project wrote: its fingerprint is the hash of the
-    config and data digest it records."""
-    try:
-        return record["fingerprint"] == _hash(record["config"], record["data"].get("sha256"))
-    except (KeyError, TypeError, AttributeError):
-        return False
-
-
 def folder_claim(cfg: config_lib.Config, out_dir: str, digest: str | None,
                  own: tuple[str, ...] = ()) -> claim_lib.Claim:
     """What a run of `cfg` (on data of `digest`) asks of `out_dir`; `own` as in `writes`."""
     return claim_lib.Claim(out_dir, writes=writes(cfg, own), may_write=(*PRODUCED, *own),
-                            is_this_run=accepts(cfg, digest),
-                            is_project_record=written_by_project, overwrite=cfg.run.overwrite)
+                            is_this_run=identity.accepts(cfg, digest),
+                            is_project_record=identity.written_by_project, overwrite=cfg.run.overwrite)
 
 
 def train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures=None, started: float | None = None, *,
@@ -299,7 +226,7 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures=None, start
     """
     cfg, notes = file_evaluation(config_lib.validate(config_lib.to_config(cfg)))
     folder_lib.prepare(out_dir)
-    digest = data_digest(cfg)
+    digest = identity.data_digest(cfg)
     claim = folder_claim(cfg, out_dir, digest, own)
     claim.check()  # and again under the lock: a folder refused outright does not even get a lock file
     with folder_lib.owned(out_dir):
@@ -311,8 +238,8 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
     clock = trainer_lib.PhaseClock()
     if started is not None:
         clock.seconds["startup"] = time.perf_counter() - started
-    fp = fingerprint(cfg, digest)
-    is_this_run = accepts(cfg, digest)
+    fp = identity.fingerprint(cfg, digest)
+    is_this_run = identity.accepts(cfg, digest)
     takeover = claim.check()
     with clock.phase("data"):
         dataset = build_dataset(cfg)
@@ -400,7 +327,7 @@ def recorded_config(results: dict, allowed_targets=()) -> config_lib.Config:
 def rebuild_dataset(results: dict, split: str | None = None, allowed_targets=()) -> data_lib.Dataset:
     """A finished run's dataset again (for `split`), refusing a data file changed since it ran."""
     cfg = recorded_config(results, allowed_targets)
-    if results["data"].get("sha256") != data_digest(cfg):
+    if results["data"].get("sha256") != identity.data_digest(cfg):
         raise config_lib.ConfigError(f"data.path={cfg.data.path!r} has changed since the run read it (SHA-256 differs)")
     return build_dataset(cfg, split)
 

@@ -124,7 +124,7 @@ def train_part(state, sums, part, num_blocks, epoch, part_index, hyper, *, cfg, 
 
 def metric_zeros(state, part: Series, cfg: train_lib.StepConfig) -> dict:
     """Host zeros `(S,)` for every metric a step reports (an epoch's sums start there)."""
-    one = jax.tree.map(lambda a: a[0], state)
+    one = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), state)  # arrays or abstract values
     batch = train_lib.batch_of(part, 0, cfg.batch_size, cfg.weights.horizon)
     shapes = jax.eval_shape(functools.partial(train_lib.train_step, cfg=cfg), one, batch, jnp.int32(0))[1]
     num_seeds = jax.tree.leaves(state)[0].shape[0]

@@ -326,11 +326,30 @@ def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig, start: Start = Start
     return jax.tree.map(lambda *leaves: np.stack(leaves), *states)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
-def _init_seed(init_key, shuffle_key, data, fitted, *, cfg: StepConfig) -> TrainState:
+def abstract_seeds(cfg: StepConfig, num_seeds: int, start: Start = Start(), stop: Windows | None = None) -> TrainState:
+    """The shapes and dtypes of `init_seeds`' stacked states (after `start_best` with early
+    stopping's windows `stop`), traced, not computed: what a program is compiled for ahead of them."""
+    key = compile_key(cfg)
+    init_key, shuffle_key = seed_keys(0, 1)
+    one = jax.eval_shape(functools.partial(init_one_seed, cfg=key), init_key[0], shuffle_key[0], start.data, start.fitted)
+    stacked = jax.tree.map(lambda a: jax.ShapeDtypeStruct((num_seeds, *a.shape), a.dtype), one)
+    return stacked if stop is None else jax.eval_shape(functools.partial(start_best, cfg=key), stacked, stop)
+
+
+# LLVM's level 1 instead of XLA's default compiles the init in 60-70 % of the time (the random draws'
+# many small loops) with the same bits (tests/test_train.py); the step's program is not: there level 1
+# compiles no faster and its floats differ.
+INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+
+
+def init_one_seed(init_key, shuffle_key, data, fitted, *, cfg: StepConfig) -> TrainState:
+    """One seed's initial training state (traced; `init_seeds` runs it compiled)."""
     params = model_lib.init_params(cfg.spec, init_key, data, fitted)
     return TrainState(params=params, opt_state=cfg.optimizer.init(params), diverged=jnp.zeros((), bool),
                       diverged_epoch=jnp.full((), -1, jnp.int32), shuffle_key=jax.random.key_data(shuffle_key))
+
+
+_init_seed = jax.jit(init_one_seed, static_argnames=("cfg",), compiler_options=INIT_COMPILER_OPTIONS)
 
 
 @functools.partial(jax.jit, static_argnames=("spec",))

@@ -5,6 +5,7 @@ The trainer times its own phases (`PhaseClock`); `timing.json` and the benchmark
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import dataclasses
 import json
@@ -141,6 +142,20 @@ def chunk_runner(cfg: config_lib.Config, plan: Plan, data, stop=None):
     return ResidentChunks(plan, data, hyper, stop)
 
 
+@contextlib.contextmanager
+def compiled_ahead(chunks, state_like, num_epochs: int):
+    """Compile the first chunk's program (`num_epochs` long; none for 0) for the abstract state
+    `state_like` in a background thread while the block runs; yields its future. The block is the
+    state init and restore. An XLA compile does not hold Python's lock (and already uses every
+    core), so what this gains is the tracing and lowering of one beside the XLA compile of the
+    other: 2-3 s of a cold default run's 13 before its training (docs/performance.md)."""
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="compile-ahead") as pool:
+        if num_epochs <= 0:
+            yield pool.submit(lambda: None)
+        else:
+            yield pool.submit(chunks.compile, state_like, jnp.int32(0), num_epochs)
+
+
 def device_stop_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows | None:
     """Early stopping's held-out windows, float32, replicated over the seed mesh (None without it)."""
     if not plan.step_cfg.early_stopping:
@@ -266,20 +281,20 @@ def checkpoint_due(epoch: int, total: int, run: config_lib.RunConfig, since_last
     return epoch == total or (epoch % run.checkpoint_every == 0 and since_last_s >= run.checkpoint_min_s)
 
 
-def train_chunks(cfg, plan: Plan, state, data, start: int, ckpts, metrics_path: str, clock: PhaseClock,
-                 init: train_lib.Start = train_lib.Start(), stop: windows_lib.Windows | None = None):
-    """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every`: `(final state, checkpoints written)`.
+def train_chunks(cfg, plan: Plan, state, chunks, start: int, ckpts, metrics_path: str, clock: PhaseClock,
+                 init: train_lib.Start = train_lib.Start()):
+    """Epochs `start .. plan.epochs` in compiled chunks of `run.log_every` (`chunks`, a `chunk_runner`):
+    `(final state, checkpoints written)`.
 
     A SIGINT or SIGTERM lets the chunk in flight finish; its state is checkpointed (and on disk)
     before `Stopped` is raised, so `run.resume=true` continues exactly there. After the last
     epoch, and before its checkpoint, the operator's `finalize` runs on the training data
-    `init.data` (a least-squares refit). `stop`: early stopping's held-out windows.
+    `init.data` (a least-squares refit).
     """
     rows = read_metrics(metrics_path, start)
     lines = [json.dumps(row) for row in rows]  # each row serialized once: the file is rewritten per chunk
     writers = loggers_lib.open_writers(cfg.run.loggers, os.path.dirname(metrics_path), rows,
                                        config=plan.recorded_config, wandb_mode=str(cfg.run.wandb_mode))
-    chunks = chunk_runner(cfg, plan, data, stop)
     epoch, saves, last_save, saved_at = start, 0, time.perf_counter(), start
 
     def save():
@@ -340,15 +355,22 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_li
     with clock.phase("trainer"):
         run_plan = plan(cfg, step_cfg, fingerprint)
         data, stop = training_data(cfg, dataset, run_plan), device_stop_windows(dataset, run_plan)
-        with clock.phase("init"):
-            state = fresh_state(cfg, step_cfg, init, stop)
-        with clock.phase("restore"):
-            state, start, meta = resume(run_plan, ckpts, state, out_dir, is_this_run)
+        chunks = chunk_runner(cfg, run_plan, data, stop)
+        state_like = devices_lib.seed_sharded(train_lib.abstract_seeds(step_cfg, cfg.train.seeds, init, stop),
+                                              run_plan.mesh)
+        first = min(cfg.run.log_every, run_plan.epochs - (ckpts.latest_epoch() or 0))  # a resume's guess
+        with compiled_ahead(chunks, state_like, first) as ahead:
+            with clock.phase("init"):
+                state = fresh_state(cfg, step_cfg, init, stop)
+            with clock.phase("restore"):
+                state, start, meta = resume(run_plan, ckpts, state, out_dir, is_this_run)
+            with clock.phase("compile"):  # what the compile takes beyond the init and restore
+                ahead.result()
         if meta is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
             clock.add_trained(meta)
         state = devices_lib.shard_seeds(state, run_plan.mesh)
-        state, saves = train_chunks(cfg, run_plan, state, data, start, ckpts, os.path.join(out_dir, METRICS), clock,
-                                    init, stop)
+        state, saves = train_chunks(cfg, run_plan, state, chunks, start, ckpts, os.path.join(out_dir, METRICS),
+                                    clock, init)
         host_state = jax.tree.map(np.asarray, state)
     info = {"devices": int(run_plan.mesh.size), "steps_per_epoch": step_cfg.num_blocks, "checkpoints": saves}
     return host_state, info | ({} if meta is None else {"resumed_at_epoch": start})

@@ -34,6 +34,19 @@ def test_report_and_targets_come_from_the_measurements():
     assert targets["real_vs_torch"]["value"] == real["loop_ms_per_step"] / results["torch"]["ms_per_step"]["10"]
     assert targets["real_vs_chunk_pendulum"]["value"] == real["loop_ms_per_step"] / row["vmapped"]["median_ms"]
     assert targets["grid_s"]["value"] == results["grid"]["total_s"]
+    cold = results["startup"]["cold"]
+    assert targets["cold_outside_train"]["value"] == pytest.approx(cold["wall_s"] / cold["timing"]["train_s"] - 1)
+
+
+def test_the_benchmark_compiles_without_the_persistent_cache():
+    """Its compile times are cold: `python -m experiments.benchmark` turns the cache off in its own
+    process and in what it starts."""
+    import subprocess
+
+    code = ("import os, runpy; runpy.run_module('experiments.benchmark')  # as `python -m`, without its main\n"
+            "import jax; print(jax.config.jax_enable_compilation_cache, repr(os.environ['JAX_COMPILATION_CACHE_DIR']))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "''"]
 
 
 def test_missing_parts_are_not_measured():

@@ -19,6 +19,7 @@ from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import files as files_lib
 from tcblran_jax import inference
 from tcblran_jax import peers
+from tcblran_jax import identity as identity_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax import windows as windows_lib
 from tcblran_jax.data import DataError, Scaler, add_noise, gaussian_noise, noise_variance
@@ -419,4 +420,4 @@ def test_a_file_without_test_arrays_is_evaluated_on_its_last_episode_and_config_
     system = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["system"]
     assert system == {"name": "from_file", "n_train": None, "dt": 0.05, "episodes": 2, "obs_dim": 2, "input_dim": 1}
     again, _ = run_lib.file_evaluation(config_lib.validate(cfg))  # the same command is the same run (resumable)
-    assert run_lib.fingerprint(again, run_lib.data_digest(again)) == results["fingerprint"]
+    assert identity_lib.fingerprint(again, identity_lib.data_digest(again)) == results["fingerprint"]

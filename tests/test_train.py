@@ -127,6 +127,16 @@ def test_settings_differing_in_traced_values_share_one_executable(state3):
 # ------------------------------------------------- seeds
 
 
+def test_the_init_compiler_options_keep_the_default_levels_bits(state3):
+    """`train.INIT_COMPILER_OPTIONS` shorten the init's compile; its numbers are XLA's default level's."""
+    init_keys, shuffle_keys = train_lib.seed_keys(0, 3)
+    default_level = jax.jit(train_lib.init_one_seed, static_argnames=("cfg",))
+    for s in range(3):
+        ref = default_level(init_keys[s], shuffle_keys[s], None, None, cfg=train_lib.compile_key(CFG))
+        for ours, theirs in zip(jax.tree.leaves(_seed(state3, s)), jax.tree.leaves(ref)):
+            np.testing.assert_array_equal(ours, np.asarray(theirs))
+
+
 def test_seed_keys_do_not_depend_on_the_seed_count():
     i3, s3 = train_lib.seed_keys(7, 3)
     i5, s5 = train_lib.seed_keys(7, 5)

@@ -25,6 +25,7 @@ from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import folder as folder_lib
 from tcblran_jax import inference
 from tcblran_jax import loading as loading_lib
+from tcblran_jax import identity as identity_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax import trainer as trainer_lib
 from tcblran_jax.cli import refuse_bad_input
@@ -210,7 +211,7 @@ def test_04_a_changed_data_file_is_refused_on_rerun_and_rebuild(tmp_path):
     np.savez(path, y=y, u=rng.uniform(-1, 1, (39, 1)), dt=0.1)
     cfg = tiny(system={"name": "from_file", "n_train": None}, data={"path": str(path)}, train={"batch_size": 8})
     results = run_lib.train_and_evaluate(cfg, str(tmp_path / "run"))
-    assert results["data"]["sha256"] == run_lib.data_digest(cfg)
+    assert results["data"]["sha256"] == identity_lib.data_digest(cfg)
     np.savez(path, y=y + 1e-3, u=rng.uniform(-1, 1, (39, 1)), dt=0.1)
     with pytest.raises(ConfigError, match="another config"):
         run_lib.train_and_evaluate(config_lib.to_config(config_lib.recorded(cfg) | {"run": {"resume": True}}),
@@ -430,18 +431,18 @@ def _legacy(record: dict, drop=("train", "ema_decay"), **changes) -> dict:
     for dotted, value in changes.items():
         section, key = dotted.split("__")
         config[section][key] = value
-    return record | {"config": config, "fingerprint": run_lib._hash(config, None)}
+    return record | {"config": config, "fingerprint": identity_lib.record_hash(config, None)}
 
 
 def test_a_run_made_before_a_config_field_existed_is_the_same_run(finished, tmp_path):
     cfg, record = tiny(), finished[1]
-    assert run_lib.same_run(cfg, None, record)
-    assert run_lib.same_run(cfg, None, _legacy(record))  # completed with today's default: ema_decay 0
-    assert not run_lib.same_run(cfg, None, _legacy(record, train__lr=0.5))  # another config
-    assert not run_lib.same_run(tiny(train={"ema_decay": 0.9}), None, _legacy(record))
+    assert identity_lib.same_run(cfg, None, record)
+    assert identity_lib.same_run(cfg, None, _legacy(record))  # completed with today's default: ema_decay 0
+    assert not identity_lib.same_run(cfg, None, _legacy(record, train__lr=0.5))  # another config
+    assert not identity_lib.same_run(tiny(train={"ema_decay": 0.9}), None, _legacy(record))
     forged = _legacy(record) | {"fingerprint": record["fingerprint"][::-1]}
-    assert not run_lib.same_run(cfg, None, forged)  # its config does not hash to its fingerprint
-    assert not run_lib.same_run(cfg, "0" * 64, _legacy(record))  # another data file
+    assert not identity_lib.same_run(cfg, None, forged)  # its config does not hash to its fingerprint
+    assert not identity_lib.same_run(cfg, "0" * 64, _legacy(record))  # another data file
     # end to end: the finished run in the old format is re-evaluated, not refused
     out = _copy_run(finished[0], tmp_path / "run")
     (out / "results.json").write_text(json.dumps(_legacy(record)))
@@ -625,7 +626,7 @@ def test_a_finished_run_is_extended_to_more_epochs_as_a_run_trained_that_long(fi
         run_lib.train_and_evaluate(tiny(train={"epochs": 20}, run={"resume": True}), str(out))
     extended = run_lib.train_and_evaluate(tiny(train={"epochs": 20}, run={"extend": True}), str(out))
     whole = run_lib.train_and_evaluate(longer, str(tmp_path / "whole"))
-    assert extended["fingerprint"] == whole["fingerprint"] == run_lib.fingerprint(longer)
+    assert extended["fingerprint"] == whole["fingerprint"] == identity_lib.fingerprint(longer)
     assert extended["evaluation"]["summary"] == whole["evaluation"]["summary"]
     assert (out / "metrics.jsonl").read_text() == (tmp_path / "whole" / "metrics.jsonl").read_text()
     with pytest.raises(ConfigError, match="another config"):  # shorter, or another setting: not an extension

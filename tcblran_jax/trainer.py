@@ -144,16 +144,13 @@ def chunk_runner(cfg: config_lib.Config, plan: Plan, data, stop=None):
 
 @contextlib.contextmanager
 def compiled_ahead(chunks, state_like, num_epochs: int):
-    """Compile the first chunk's program (`num_epochs` long; none for 0) for the abstract state
-    `state_like` in a background thread while the block runs; yields its future. The block is the
+    """Compile the first chunk's program (`num_epochs` long) for the abstract state `state_like` in
+    a background thread while the block runs; yields its future (None for 0 epochs). The block is the
     state init and restore. An XLA compile does not hold Python's lock (and already uses every
     core), so what this gains is the tracing and lowering of one beside the XLA compile of the
-    other: 2-3 s of a cold default run's 13 before its training (docs/performance.md)."""
+    other: 1.8-3.5 s of the 12.5-14.4 a cold default run spends there (docs/performance.md)."""
     with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="compile-ahead") as pool:
-        if num_epochs <= 0:
-            yield pool.submit(lambda: None)
-        else:
-            yield pool.submit(chunks.compile, state_like, jnp.int32(0), num_epochs)
+        yield pool.submit(chunks.compile, state_like, jnp.int32(0), num_epochs) if num_epochs > 0 else None
 
 
 def device_stop_windows(dataset: Dataset, plan: Plan) -> windows_lib.Windows | None:
@@ -364,8 +361,9 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_li
                 state = fresh_state(cfg, step_cfg, init, stop)
             with clock.phase("restore"):
                 state, start, meta = resume(run_plan, ckpts, state, out_dir, is_this_run)
-            with clock.phase("compile"):  # what the compile takes beyond the init and restore
-                ahead.result()
+            if ahead is not None:  # a finished run resumed compiles nothing
+                with clock.phase("compile"):  # what the compile takes beyond the init and restore
+                    ahead.result()
         if meta is not None:  # the seconds that trained the checkpoint count too: a resume keeps them
             clock.add_trained(meta)
         state = devices_lib.shard_seeds(state, run_plan.mesh)

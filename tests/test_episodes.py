@@ -17,9 +17,9 @@ from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import loading
 from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import files as files_lib
+from tcblran_jax import identity as identity_lib
 from tcblran_jax import inference
 from tcblran_jax import peers
-from tcblran_jax import identity as identity_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax import windows as windows_lib
 from tcblran_jax.data import DataError, Scaler, add_noise, gaussian_noise, noise_variance

@@ -23,9 +23,9 @@ from tcblran_jax import claim as claim_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import folder as folder_lib
+from tcblran_jax import identity as identity_lib
 from tcblran_jax import inference
 from tcblran_jax import loading as loading_lib
-from tcblran_jax import identity as identity_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax import trainer as trainer_lib
 from tcblran_jax.cli import refuse_bad_input

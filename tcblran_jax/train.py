@@ -330,8 +330,8 @@ def abstract_seeds(cfg: StepConfig, num_seeds: int, start: Start = Start(), stop
     """The shapes and dtypes of `init_seeds`' stacked states (after `start_best` with early
     stopping's windows `stop`), traced, not computed: what a program is compiled for ahead of them."""
     key = compile_key(cfg)
-    init_key, shuffle_key = seed_keys(0, 1)
-    one = jax.eval_shape(functools.partial(init_one_seed, cfg=key), init_key[0], shuffle_key[0], start.data, start.fitted)
+    rng = jax.eval_shape(lambda: jax.random.key(0))  # a key's type, without running anything
+    one = jax.eval_shape(functools.partial(init_one_seed, cfg=key), rng, rng, start.data, start.fitted)
     stacked = jax.tree.map(lambda a: jax.ShapeDtypeStruct((num_seeds, *a.shape), a.dtype), one)
     return stacked if stop is None else jax.eval_shape(functools.partial(start_best, cfg=key), stacked, stop)
 

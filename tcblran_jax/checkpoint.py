@@ -7,6 +7,7 @@ import errno
 import hashlib
 import json
 import logging
+import math
 import os
 import re
 import shutil
@@ -112,6 +113,15 @@ def _umask() -> int:
 
 def write_json_atomic(path: str, obj: Any) -> None:
     write_atomic(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")
+
+
+def finite_json(obj: Any) -> Any:
+    """`obj` with every non-finite float (an undefined score or mean) as None: strict JSON has no inf."""
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return (float(obj) if math.isfinite(obj) else None) if isinstance(obj, float) else obj
 
 
 def read_json(path: str) -> dict:

@@ -41,17 +41,6 @@ def _geometric_mean(values) -> float:
     return float(np.exp(np.mean(np.log(values))))
 
 
-def _json_ready(value):
-    """`value` with every non-finite float (an undefined cell's inf score) as None, for strict JSON."""
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value if isinstance(value, (str, int, float, bool, type(None))) else str(value)
-
-
 def cell_ratios(summary: dict) -> dict:
     """`{candidate: {cell: ratio to EDMDc}}` from a control grid's summary (`control_summary.json`)."""
     ratios: dict = {}
@@ -100,7 +89,7 @@ def write(out: str, command: str) -> tuple[dict, str]:
         summary = json.load(f)
     ratios = cell_ratios(summary)
     choice = choose(ratios, prediction_errors(out)) | {"command": command, "ratios": ratios}
-    ckpt_lib.write_json_atomic(os.path.join(out, f"{RESULTS}.json"), _json_ready(choice))
+    ckpt_lib.write_json_atomic(os.path.join(out, f"{RESULTS}.json"), ckpt_lib.finite_json(choice))
     header = ["candidate", "score (geometric mean of ratio to EDMDc)", "cells better than EDMDc",
               "validation prediction error"]
     rows = [[n, choice["scores"][n], f"{choice['cells_better_than_edmdc'][n]} of {len(choice['cells'])}",

@@ -238,15 +238,6 @@ def wins(table: dict, stat: str) -> dict:
     return {n: {"wins": w, "losses": l} for n, (w, l) in sorted(out.items())}
 
 
-def _json_safe(obj):
-    """`obj` with every non-finite float as None (JSON has no inf)."""
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return _finite(obj) if isinstance(obj, float) else obj
-
-
 def selection_text(scores: dict, choice: dict) -> str:
     cells = sorted({c for by in scores.values() for by_cell in by.values() for c in by_cell})
     names = [n for n in CANDIDATES if any(n in by for by in scores.values())]
@@ -281,7 +272,7 @@ def write(out: str, choice: dict, scores: dict, table: dict, command: str, selec
     result = {"command": command, "select_seeds": list(select), "report_seeds": list(report_seeds),
               "regimes": {k: list(v) for k, v in REGIMES.items()}, "margin": MARGIN, "selection": scores,
               "choice": choice, "report": table, "wins": won}
-    ckpt_lib.write_json_atomic(os.path.join(out, PROTOCOL + ".json"), _json_safe(result))
+    ckpt_lib.write_json_atomic(os.path.join(out, PROTOCOL + ".json"), ckpt_lib.finite_json(result))
     parts = [f"`{command}`", selection_text(scores, choice)]
     if table:
         parts += [report_text(table)] + [

@@ -28,15 +28,17 @@ def seed_mesh(num_seeds: int, max_devices: int | None = None) -> Mesh:
     count = max(d for d in range(1, limit + 1) if num_seeds % d == 0)
     return Mesh(np.array(devices[:count]), ("seeds",))
 
+def seed_sharding(mesh: Mesh) -> NamedSharding:
+    """The leading (seed) axis split across `mesh`."""
+    return NamedSharding(mesh, PartitionSpec("seeds"))
+
 def shard_seeds(tree, mesh: Mesh):
     """Place the leading (seed) axis of every leaf across `mesh`."""
-    sharding = NamedSharding(mesh, PartitionSpec("seeds"))
-    return jax.device_put(tree, sharding)
+    return jax.device_put(tree, seed_sharding(mesh))
 
 def seed_sharded(abstract, mesh: Mesh):
     """Abstract values (shape, dtype) placed as `shard_seeds` places arrays, for compiling ahead of them."""
-    sharding = NamedSharding(mesh, PartitionSpec("seeds"))
-    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), abstract)
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=seed_sharding(mesh)), abstract)
 
 def replicate(tree, mesh: Mesh):
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

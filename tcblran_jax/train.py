@@ -336,12 +336,6 @@ def abstract_seeds(cfg: StepConfig, num_seeds: int, start: Start = Start(), stop
     return stacked if stop is None else jax.eval_shape(functools.partial(start_best, cfg=key), stacked, stop)
 
 
-# LLVM's level 1 instead of XLA's default compiles the init in 60-70 % of the time (the random draws'
-# many small loops) with the same bits (tests/test_train.py); the step's program is not: there level 1
-# compiles no faster and its floats differ.
-INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
-
-
 def init_one_seed(init_key, shuffle_key, data, fitted, *, cfg: StepConfig) -> TrainState:
     """One seed's initial training state (traced; `init_seeds` runs it compiled)."""
     params = model_lib.init_params(cfg.spec, init_key, data, fitted)
@@ -349,6 +343,10 @@ def init_one_seed(init_key, shuffle_key, data, fitted, *, cfg: StepConfig) -> Tr
                       diverged_epoch=jnp.full((), -1, jnp.int32), shuffle_key=jax.random.key_data(shuffle_key))
 
 
+# LLVM's level 1 instead of XLA's default compiles the init in 60-70 % of the time (the random draws'
+# many small loops) with the same bits (tests/test_train.py); the step's program is not: there level 1
+# compiles no faster and its floats differ.
+INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
 _init_seed = jax.jit(init_one_seed, static_argnames=("cfg",), compiler_options=INIT_COMPILER_OPTIONS)
 
 

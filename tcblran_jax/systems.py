@@ -147,16 +147,20 @@ def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, 
     intervals: `uniform` levels (the paper's), `prbs` levels of +-u_max (a random binary sequence,
     Ljung 1999 section 13.3), or a `multisine`, the sum of `MULTISINE_COMPONENTS` sinusoids with
     random phases at frequencies spread geometrically from one period over the signal to the
-    fastest its hold allows (Pintelon and Schoukens 2012), scaled to a peak of u_max."""
+    fastest its hold allows (Pintelon and Schoukens 2012), scaled to a peak of u_max.
+
+    Drawn and computed in float32 whatever `jax_enable_x64` says, so that a process with x64 on
+    (a control study, a user's session) rebuilds the very inputs a run trained on."""
     if hold < 1:
         raise ValueError(f"hold must be >= 1, got {hold}")
     if signal not in SIGNALS:
         raise ValueError(f"signal={signal!r}; allowed: {list(SIGNALS)}")
     num_levels = -(-num_steps // hold)
     if signal == "uniform":
-        levels = jax.random.uniform(key, (num_levels, input_dim), minval=-u_max, maxval=u_max)
+        levels = jax.random.uniform(key, (num_levels, input_dim), jnp.float32, minval=-u_max, maxval=u_max)
     elif signal == "prbs":
-        levels = u_max * jnp.where(jax.random.bernoulli(key, shape=(num_levels, input_dim)), 1.0, -1.0)
+        levels = u_max * jnp.where(jax.random.bernoulli(key, jnp.float32(0.5), (num_levels, input_dim)),
+                                   jnp.float32(1.0), jnp.float32(-1.0))
     else:
         levels = u_max * _multisine(key, num_levels, input_dim)
     return jnp.repeat(levels, hold, axis=0)[:num_steps]
@@ -164,9 +168,9 @@ def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, 
 
 def _multisine(key: Array, num_levels: int, input_dim: int) -> Array:
     """`(num_levels, input_dim)` random-phase multisines sampled once per level, peak 1."""
-    cycles = jnp.geomspace(1.0, max(num_levels / 2.0, 1.0), MULTISINE_COMPONENTS)  # over the whole signal
-    phases = jax.random.uniform(key, (MULTISINE_COMPONENTS, input_dim), maxval=2 * jnp.pi)
-    t = jnp.arange(num_levels) / num_levels
+    cycles = jnp.geomspace(1.0, max(num_levels / 2.0, 1.0), MULTISINE_COMPONENTS, dtype=jnp.float32)  # over the whole signal
+    phases = jax.random.uniform(key, (MULTISINE_COMPONENTS, input_dim), jnp.float32, maxval=2 * jnp.pi)
+    t = jnp.arange(num_levels, dtype=jnp.float32) / num_levels
     wave = jnp.sum(jnp.sin(2 * jnp.pi * cycles[None, :, None] * t[:, None, None] + phases[None]), axis=1)
     return wave / jnp.max(jnp.abs(wave), axis=0, keepdims=True)
 

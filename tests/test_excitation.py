@@ -33,3 +33,15 @@ def test_another_training_excitation_changes_the_training_data_not_the_test_set(
     assert prbs.y_train.shape == uniform.y_train.shape
     np.testing.assert_allclose(prbs.y_train[0], uniform.y_train[0])  # the same initial state, x0
     assert not np.allclose(prbs.y_train, uniform.y_train)
+
+
+@pytest.mark.parametrize("signal", ["uniform", "prbs", "multisine"])
+def test_the_inputs_are_the_same_bits_with_x64_on(signal):
+    """A process with x64 on (a control study, a user's session) must rebuild the inputs a run
+    trained on: before, the uniform levels and the multisine's phases were drawn in float64 there."""
+    draw = lambda: np.asarray(random_control(jax.random.key(5), 40, 2, u_max=0.7, hold=3, signal=signal))  # noqa: E731
+    plain = draw()
+    with jax.enable_x64(True):
+        wide = draw()
+    assert plain.dtype == wide.dtype == np.float32
+    np.testing.assert_array_equal(plain, wide)

@@ -22,6 +22,14 @@ class Signal(enum.StrEnum):
     multisine = "multisine"
 
 
+class StopOn(enum.StrEnum):
+    """Early stopping's score on the held-out windows: the `k_m`-step prediction error, or that
+    error plus its cross-correlation with past inputs (the input-driven part counted again)."""
+
+    prediction = "prediction"
+    input_correlation = "input_correlation"
+
+
 class Split(enum.StrEnum):
     test = "test"
     validation = "validation"

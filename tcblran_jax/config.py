@@ -16,7 +16,7 @@ from typing import Any, Optional
 from omegaconf import DictConfig, OmegaConf
 
 from tcblran_jax import limits, pieces
-from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Signal, Split, WandbMode
+from tcblran_jax.choices import Batching, Ensemble, EvalICs, Logger, Signal, Split, StopOn, WandbMode
 from tcblran_jax.losses import LossWeights
 from tcblran_jax.model import Discretization, ModelSpec
 from tcblran_jax.peers import PEERS
@@ -111,6 +111,7 @@ class TrainConfig:
     grad_clip: float = 0.05
     ema_decay: float = 0.0  # evaluate a moving average of the parameters with this decay per step (0: off, the paper)
     early_stopping: bool = False  # keep the epoch of lowest validation error on held-out trajectories (docs/method.md)
+    stop_on: StopOn = StopOn.prediction  # early stopping's score: prediction, or input_correlation (docs/method.md)
     data_budget_mb: Optional[float] = None  # device MB for the training data; over it, stream episodes (docs/usage.md)
     optimizer: dict[str, Any] = field(default_factory=lambda: _piece("optimizer"))  # tcblran_jax.pieces.optimizers
 

@@ -73,6 +73,7 @@ class StepConfig:
     grad_clip: float
     ema_decay: float = 0.0  # static: 0 keeps no parameter average at all
     early_stopping: bool = False  # static: keep the parameters of lowest validation error (`Best`)
+    stop_on: str = "prediction"  # static: `validation_error`'s score
     method: pieces.Optimizer = pieces.DEFAULTS["optimizer"]  # `train.optimizer`
 
     def learning_rate(self, epoch: int) -> float:
@@ -174,11 +175,17 @@ def with_model_params(state: TrainState, params) -> TrainState:
 
 
 def validation_error(cfg: StepConfig, params, stop: Windows):
-    """The `k_m`-step prediction error (`losses.forward_loss`) of `params` on held-out windows `stop`."""
+    """The `k_m`-step prediction error (`losses.forward_loss`) of `params` on held-out windows `stop`;
+    with `stop_on="input_correlation"`, plus the errors' cross-correlation with past inputs
+    (`pieces.InputCorrelation`, the correlation test of Ljung 1999 section 16.6)."""
     spec, k_m = cfg.spec, cfg.weights.k_m
     y, u, mask = stop
     z = model_lib.latent_rollout(spec, params, model_lib.encode(spec, params, y[:, 0]), u[:, :k_m])
-    return losses_lib.forward_loss(model_lib.decode(spec, params, z), y, mask, k_m)
+    y_hat = model_lib.decode(spec, params, z)
+    error = losses_lib.forward_loss(y_hat, y, mask, k_m)
+    if cfg.stop_on == "input_correlation":
+        error = error + pieces.InputCorrelation()(spec, params, stop, z, y_hat)
+    return error
 
 
 def keep_best(state: TrainState, cfg: StepConfig, stop: Windows, epochs_done) -> tuple[TrainState, jax.Array]:

@@ -102,22 +102,28 @@ def test_the_least_squares_operator_is_lstsq_on_the_same_latents(form):
     np.testing.assert_allclose(predicted, expected, rtol=1e-6, atol=1e-8)
 
 
+def _input_correlation_loop(y, u, y_hat, mask):
+    """`pieces.InputCorrelation` as a NumPy loop over horizons, inputs and windows."""
+    k_m = y_hat.shape[1] - 1
+    du = u[:, :k_m] - u[:, :k_m].mean(axis=(0, 1))
+    expected = []
+    for k in range(1, k_m + 1):
+        rows = [i for i in range(y.shape[0]) if mask[i, k]]
+        total = 0.0
+        for j in range(k):  # the inputs u_0 .. u_{k-1} drove the k-step error
+            cov = sum(np.outer(y_hat[i, k] - y[i, k], du[i, j]) for i in rows) / max(len(rows), 1)
+            total += np.sum(cov**2)
+        expected.append(total)
+    return 0.5 * np.mean(expected) / (np.mean(du**2) + 1e-12)
+
+
 def test_the_input_correlation_term_is_a_numpy_loop():
     rng = np.random.default_rng(3)
     m_, k_m, n, m = 6, 4, 3, 2
     y, u = rng.normal(size=(m_, k_m + 1, n)), rng.normal(size=(m_, k_m, m))
     y_hat, mask = rng.normal(size=(m_, k_m + 1, n)), np.ones((m_, k_m + 1), bool)
     mask[4:, 3:] = False
-    du = u - u.mean(axis=(0, 1))
-    expected = []
-    for k in range(1, k_m + 1):
-        rows = [i for i in range(m_) if mask[i, k]]
-        total = 0.0
-        for j in range(k):  # the inputs u_0 .. u_{k-1} drove the k-step error
-            cov = sum(np.outer(y_hat[i, k] - y[i, k], du[i, j]) for i in rows) / len(rows)
-            total += np.sum(cov**2)
-        expected.append(total)
-    expected = 0.5 * np.mean(expected) / (np.mean(du**2) + 1e-12)
+    expected = _input_correlation_loop(y, u, y_hat, mask)
     term = pieces.InputCorrelation(weight=1.0)
     with jax.enable_x64(True):
         got = term(None, None, (jnp.asarray(y), jnp.asarray(u), jnp.asarray(mask)), None, jnp.asarray(y_hat))
@@ -220,6 +226,28 @@ def test_early_stopping_keeps_the_lowest_validation_error_never_worse_than_the_c
     first = jax.tree.map(lambda a: a[0], loaded.params)
     stop = jax.tree.map(jnp.asarray, trainer_lib.device_stop_windows(dataset, plan))
     np.testing.assert_allclose(float(train_lib.validation_error(step, first, stop)), kept[0], rtol=1e-5)
+
+
+def test_early_stopping_on_input_correlation_adds_the_held_out_errors_cross_correlation_with_the_inputs():
+    from tcblran_jax import trainer as trainer_lib
+    from tcblran_jax import train as train_lib
+
+    train = TINY["train"] | {"early_stopping": True, "stop_on": "input_correlation"}
+    cfg = config_lib.to_config(TINY | {"model": CLASSICAL | {"k_m": 4}, "train": train})
+    dataset = run_lib.build_dataset(cfg)
+    spec, start = run_lib.fitted_model(cfg, dataset)
+    step = run_lib.step_config(cfg, dataset, spec)
+    stop_np = trainer_lib.device_stop_windows(dataset, trainer_lib.plan(cfg, step, ""))
+    stop = jax.tree.map(jnp.asarray, stop_np)
+    params = jax.tree.map(lambda a: a[0], trainer_lib.fresh_state(cfg, step, start, stop).params)
+    z = model_lib.latent_rollout(spec, params, model_lib.encode(spec, params, stop[0][:, 0]), stop[1][:, :4])
+    y_hat = np.asarray(model_lib.decode(spec, params, z), np.float64)
+    plain = float(train_lib.validation_error(dataclasses.replace(step, stop_on="prediction"), params, stop))
+    y, u, mask = (np.asarray(a) for a in stop_np)
+    expected = plain + _input_correlation_loop(y.astype(np.float64), u.astype(np.float64), y_hat, mask)
+    np.testing.assert_allclose(float(train_lib.validation_error(step, params, stop)), expected, rtol=1e-4)
+    with pytest.raises(config_lib.ConfigError, match="stop_on"):
+        config_lib.to_config(TINY | {"train": TINY["train"] | {"stop_on": "control"}})
 
 
 def test_an_optax_optimiser_by_name_is_the_one_the_step_uses(dataset):

@@ -4,7 +4,6 @@ package."""
 
 import dataclasses
 import json
-import sys
 
 import jax
 import jax.numpy as jnp

@@ -283,6 +283,8 @@ def _validate_train(t: TrainConfig) -> None:
     _need(0 <= t.ema_decay < 1, f"train.ema_decay={t.ema_decay} must be in [0, 1)")
     _need(t.batch_size >= 1, f"train.batch_size={t.batch_size} must be >= 1")
     _need(t.data_budget_mb is None or t.data_budget_mb > 0, f"train.data_budget_mb={t.data_budget_mb} must be > 0 or null")
+    _need(t.early_stopping or t.stop_on == StopOn.prediction,
+          f"train.stop_on={t.stop_on} is early stopping's score: set train.early_stopping=true, or leave stop_on")
     _need(list(t.decay_epochs) == sorted(set(t.decay_epochs)),
           f"train.decay_epochs={list(t.decay_epochs)} must be strictly increasing")
     _need(all(e >= 0 for e in t.decay_epochs), f"train.decay_epochs={list(t.decay_epochs)} must be >= 0")

@@ -247,6 +247,8 @@ def test_early_stopping_on_input_correlation_adds_the_held_out_errors_cross_corr
     np.testing.assert_allclose(float(train_lib.validation_error(step, params, stop)), expected, rtol=1e-4)
     with pytest.raises(config_lib.ConfigError, match="stop_on"):
         config_lib.to_config(TINY | {"train": TINY["train"] | {"stop_on": "control"}})
+    with pytest.raises(config_lib.ConfigError, match="set train.early_stopping=true"):
+        config_lib.validate(config_lib.to_config(TINY | {"train": TINY["train"] | {"stop_on": "input_correlation"}}))
 
 
 def test_an_optax_optimiser_by_name_is_the_one_the_step_uses(dataset):

@@ -31,7 +31,6 @@ from tcblran_jax import config as config_lib
 from tcblran_jax import folder as folder_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax.cli import BAD_INPUT, one_line_config_errors, refuse_bad_input
-from tcblran_studies import plots
 
 config_lib.register()
 
@@ -104,6 +103,8 @@ def job_log(out_dir: str) -> tuple[str, ...]:
 
 def error_vs_time(results: dict, out_dir: str) -> None:
     """The run's figure: the error against time, per seed and for the ensemble."""
+    from tcblran_studies import plots  # matplotlib on first use: a refused run does not spend its second
+
     plots.run_error_vs_time(results, os.path.join(out_dir, FIGURE))
 
 

@@ -1,6 +1,7 @@
 """tcblran-jax: temporally-consistent bilinearly recurrent autoencoders for control systems."""
 
 from importlib import metadata as _metadata
+from typing import TYPE_CHECKING
 
 try:
     __version__ = _metadata.version("tcblran-jax")
@@ -19,8 +20,28 @@ from tcblran_jax.export import export_jax, export_npz, load_model
 from tcblran_jax.losses import LossWeights, consistency_loss, forward_loss, identity_loss, total_loss
 from tcblran_jax.model import ModelSpec, decode, encode, init_params, latent_rollout, latent_step, rollout, step_matrix
 from tcblran_jax.systems import SYSTEMS, ControlAffineSystem, make_system, random_control, simulate
-from tcblran_jax import control
-from tcblran_jax.control import MPC, Controller, FunctionPlant, Plant, closed_loop, plan
+
+if TYPE_CHECKING:  # what a type checker reads; at run time `__getattr__` imports them
+    from tcblran_jax import control
+    from tcblran_jax.control import MPC, Controller, FunctionPlant, Plant, closed_loop, plan
+
+_CONTROL = ("MPC", "Controller", "FunctionPlant", "Plant", "closed_loop", "plan")
+
+
+def __getattr__(name: str):
+    """`control` and its names, imported on first use (PEP 562): the MPC's solvers (qpax,
+    optimistix) take half a second that a run, and a refused command, do not need."""
+    if name == "control" or name in _CONTROL:
+        import importlib
+
+        control = importlib.import_module("tcblran_jax.control")
+        return control if name == "control" else getattr(control, name)
+    raise AttributeError(f"module 'tcblran_jax' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "MPC", "Controller", "FunctionPlant", "Plant", "closed_loop", "control", "plan",

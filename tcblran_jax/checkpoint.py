@@ -17,7 +17,6 @@ from typing import Any
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from tcblran_jax.failures import WriteFailed
 
@@ -25,6 +24,16 @@ from tcblran_jax.failures import WriteFailed
 # write at ERROR with a traceback. What matters reaches the caller as an exception, which this
 # module turns into one line of its own (`WriteFailed`).
 logging.getLogger("absl").setLevel(logging.CRITICAL)
+
+
+
+def _orbax():
+    """`orbax.checkpoint`, imported on first use: half a second that a refused command, and every
+    tool that reads no checkpoint, does not spend starting."""
+    import orbax.checkpoint
+
+    return orbax.checkpoint
+
 
 STORAGE_ERRORS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EIO}  # the storage, not the input
 WHAT_TO_DO = "free space (or raise the file-size or quota limit) and run again; a run resumes with run.resume=true"
@@ -191,6 +200,7 @@ class Checkpoints:
         """`read_only`: a reader, which neither creates the folder nor removes the half-written saves
         a killed run left; only the run's writer does (orbax removes them in the background, and two
         managers doing so at once raced on the same files)."""
+        ocp = _orbax()
         options = ocp.CheckpointManagerOptions(
             max_to_keep=None if read_only else max_to_keep, enable_async_checkpointing=False,
             cleanup_tmp_directories=not read_only, read_only=read_only, create=not read_only,
@@ -202,6 +212,7 @@ class Checkpoints:
     def save(self, epoch: int, state: Any, meta: dict, params: Any = None) -> None:
         """Start saving `state` and `meta` at `epoch`, and `params` as an item of its own (what a
         loaded model reads: no optimiser state); the files are written in the background."""
+        ocp = _orbax()
         host = lambda tree: jax.tree.map(lambda x: np.array(x, copy=True), tree)  # the device buffers are donated next
         items = {"state": ocp.args.StandardSave(host(state)), "meta": ocp.args.JsonSave(meta)}
         if params is not None:
@@ -211,7 +222,7 @@ class Checkpoints:
 
     def _write(self, epoch: int, items: dict) -> None:
         with jax.profiler.TraceAnnotation("checkpoint:write"):  # seen by tcblran_bench.loop_profile
-            self._manager.save(epoch, args=ocp.args.Composite(**items), force=True)
+            self._manager.save(epoch, args=_orbax().args.Composite(**items), force=True)
             self._manager.wait_until_finished()
             step = self._step_dir(epoch)
             write_atomic(os.path.join(step, DIGEST), folder_digest(step))
@@ -253,7 +264,8 @@ class Checkpoints:
     def meta(self, epoch: int) -> dict:
         """The metadata saved with checkpoint `epoch` (not verified)."""
         self.wait()
-        return dict(self._manager.restore(epoch, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
+        args = _orbax().args
+        return dict(self._manager.restore(epoch, args=args.Composite(meta=args.JsonRestore()))["meta"])
 
     def latest_epoch(self) -> int | None:
         self.wait()
@@ -266,16 +278,16 @@ class Checkpoints:
     def restore(self, epoch: int, like: Any) -> tuple[Any, dict]:
         """Restore the verified state saved at `epoch` into the structure (and dtypes) of `like`."""
         self.verify(epoch)
+        args = _orbax().args
         out = self._manager.restore(
-            epoch,
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(_abstract(like)), meta=ocp.args.JsonRestore()),
-        )
+            epoch, args=args.Composite(state=args.StandardRestore(_abstract(like)), meta=args.JsonRestore()))
         return _cast_like(like, out["state"]), dict(out["meta"])
 
     def restore_params(self, epoch: int, like: Any) -> Any:
         """Restore only the verified `params` item saved at `epoch`, in the structure of `like`."""
         self.verify(epoch)
-        out = self._manager.restore(epoch, args=ocp.args.Composite(params=ocp.args.StandardRestore(_abstract(like))))
+        args = _orbax().args
+        out = self._manager.restore(epoch, args=args.Composite(params=args.StandardRestore(_abstract(like))))
         return _cast_like(like, out["params"])
 
     def set_aside(self, epoch: int) -> str:

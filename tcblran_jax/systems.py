@@ -6,7 +6,6 @@ import dataclasses
 import functools
 from typing import Any, Callable, Mapping
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -184,6 +183,8 @@ def interval_step(system: ControlAffineSystem, x: Array, u_k: Array, dt: float, 
     `throw=True`, are), because JAX never puts an executable that holds one in its persistent
     compilation cache; `simulate` raises on the NaN instead.
     """
+    import diffrax  # on first use: a second that a refused command, and every tool that simulates nothing, does not spend
+
     term = diffrax.ODETerm(lambda t, x, u_k: system.vector_field(x, u_k))
     sol = diffrax.diffeqsolve(
         term, diffrax.Dopri8(), 0.0, dt, dt / 4, x, args=u_k,

@@ -8,10 +8,8 @@ import io
 import os
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from tcblran_jax import checkpoint as ckpt_lib
-from tcblran_studies.plots import save_figure
 from tcblran_studies.tables import fmt, markdown_table
 
 RESULTS = "control.json"
@@ -69,6 +67,10 @@ def write_study(out_dir: str, results: dict, trajectories: dict, reference: np.n
 def closed_loop_figure(results: dict, trajectories: dict, reference: np.ndarray, stem: str):
     """Three panels: the first state of initial condition 0 under each controller against the
     reference; the median error vs time; box plots of the error relative to no control."""
+    from matplotlib.figure import Figure  # matplotlib on first use: a refused study does not spend its second
+
+    from tcblran_studies.plots import save_figure
+
     fig = Figure(figsize=(13, 3.8), layout="constrained")
     ax_x, ax_t, ax_b = fig.subplots(1, 3)
     steps = np.arange(reference.shape[1])

@@ -132,3 +132,17 @@ def test_every_command_spells_debugging_run_debug(monkeypatch):
     for argv, debugging in ((["x", "run.debug=true"], True), (["x", "debug=true"], False), (["x"], False)):
         monkeypatch.setattr(sys, "argv", argv)
         assert cli_lib._debugging() is debugging
+
+
+def test_the_commands_start_without_the_libraries_only_their_work_needs():
+    """A refused run or study, or a `--help`, answers without importing what only the work needs
+    (about 3 s of a 2-core machine's start): the run neither the plotting, the simulator, the
+    checkpoints nor the MPC's solvers; the control study not the plotting. Each is imported on use."""
+    import subprocess
+
+    code = ("import sys; import experiments.run, tcblran_jax; "
+            "run = [m for m in ('matplotlib', 'diffrax', 'orbax.checkpoint', 'qpax', 'optimistix') if m in sys.modules]; "
+            "import experiments.control; print(run, [m for m in ('matplotlib', 'diffrax') if m in sys.modules])")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[] []"

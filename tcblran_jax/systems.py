@@ -194,21 +194,45 @@ def interval_step(system: ControlAffineSystem, x: Array, u_k: Array, dt: float, 
     return jnp.where(sol.result == diffrax.RESULTS.successful, sol.ys[-1], jnp.nan)
 
 
+# Intervals per call of the compiled simulation. Every trajectory (any length, any batch) runs
+# through this one program, BLOCK intervals at a time from the last block's state, so a run compiles
+# the simulator once, not once per shape (a second per shape, of a cold run's start); each interval
+# being its own solve, the states are those of one scan over the whole trajectory, bit for bit.
+BLOCK = 64
+
+
 @functools.partial(jax.jit, static_argnames=("system", "dt", "rtol", "atol"))
-def _simulate(system, x0, u, dt, rtol, atol):
+def _simulate_block(system, x0, u, dt, rtol, atol):
+    """The states `(BLOCK, d)` after each of the intervals of `u (BLOCK, m)` from `x0 (d,)`."""
+
     def interval(x, u_k):
         x1 = interval_step(system, x, u_k, dt, rtol=rtol, atol=atol)
         return x1, x1
 
-    _, xs = jax.lax.scan(interval, x0, u)
-    return jnp.concatenate([x0[None], xs], axis=0)
+    return jax.lax.scan(interval, x0, u)[1]
+
+
+def _trajectory(system, x0: np.ndarray, u: np.ndarray, dt: float, rtol: float, atol: float) -> np.ndarray:
+    """States `(T+1, d)` of one trajectory, `_simulate_block` at a time (the last block padded with
+    zero inputs, whose states are dropped); NaN from the first failed interval on."""
+    steps = u.shape[0]
+    padded = np.concatenate([u, np.zeros((-steps % BLOCK, u.shape[1]))])
+    states, x = [x0[None]], jnp.asarray(x0)
+    for start in range(0, padded.shape[0], BLOCK):
+        block = np.asarray(_simulate_block(system, x, jnp.asarray(padded[start : start + BLOCK]), dt, rtol, atol))
+        states.append(block)
+        if not np.isfinite(block[-1]).all():
+            states.append(np.full((padded.shape[0] - start - BLOCK, x0.shape[0]), np.nan))
+            break
+        x = jnp.asarray(block[-1])
+    return np.concatenate(states)[: steps + 1]
 
 
 def simulate(system: ControlAffineSystem, x0, u, dt: float, *, rtol: float = 1e-11, atol: float = 1e-13):
     """States `(T+1, d)` from `x0 (d,)` under `u (T, m)` held constant on each `[t_k, t_k + dt)`.
 
     Each interval is its own solve, so no step ever crosses a jump of `u`. Runs in float64
-    and accepts leading batch dimensions on `x0` and `u` (vmapped).
+    and accepts the same leading batch dimensions on `x0` and `u` (one trajectory after another).
     """
     x0 = np.asarray(x0, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
@@ -216,13 +240,14 @@ def simulate(system: ControlAffineSystem, x0, u, dt: float, *, rtol: float = 1e-
         raise ValueError(f"x0 has {x0.shape[-1]} states, system {system.name!r} has {system.state_dim}")
     if u.ndim < 2 or u.shape[-1] != system.input_dim:
         raise ValueError(f"u must be (..., T, {system.input_dim}), got {u.shape}")
+    if u.shape[:-2] != x0.shape[:-1]:
+        raise ValueError(f"x0 {x0.shape} and u {u.shape} must have the same leading (batch) dimensions")
     if dt <= 0:
         raise ValueError(f"dt must be positive, got {dt}")
+    batch = x0.shape[:-1]
     with jax.enable_x64(True):
-        fn = functools.partial(_simulate, system, dt=float(dt), rtol=rtol, atol=atol)
-        for _ in range(x0.ndim - 1):
-            fn = jax.vmap(fn)
-        xs = np.asarray(fn(jnp.asarray(x0), jnp.asarray(u)))
+        xs = np.stack([_trajectory(system, x0[i], u[i], float(dt), rtol, atol) for i in np.ndindex(batch)])
+    xs = xs.reshape(batch + xs.shape[1:])
     if not np.isfinite(xs).all():
         raise ValueError(f"the {system.name} simulation failed (the state left every bound, or an interval "
                          "needed more than 4096 solver steps)")

@@ -98,10 +98,31 @@ def test_simulate_batched_equals_separate_calls():
     assert batched.shape == (2, 3, 26, 2)
     for i in range(2):
         for j in range(3):
-            single = simulate(system, x0[i, j], u[i, j], DT)
-            np.testing.assert_allclose(batched[i, j], single, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(batched[i, j], simulate(system, x0[i, j], u[i, j], DT))
     # and the batch entries really differ (no broadcast of one trajectory)
     assert np.max(np.abs(batched[0, 0] - batched[1, 2])) > 1e-3
+
+
+def test_the_blocks_are_one_scan_over_the_trajectory_and_one_program_for_every_shape():
+    """`simulate` runs `BLOCK` intervals per call of one compiled program: its states are those of a
+    single scan over the whole trajectory, bit for bit, and no length or batch compiles another."""
+    system = make_system("duffing")
+    u = _control(3, 2 * systems_lib.BLOCK + 7, 1)  # two full blocks and a padded one
+
+    def interval(x, u_k):
+        x1 = systems_lib.interval_step(system, x, u_k, DT, rtol=1e-11, atol=1e-13)
+        return x1, x1
+
+    @jax.jit
+    def one_scan(x0, u):  # the whole trajectory in one program, as the simulator did before the blocks
+        return jnp.concatenate([x0[None], jax.lax.scan(interval, x0, u)[1]])
+
+    with jax.enable_x64(True):
+        whole = np.asarray(one_scan(jnp.asarray(X0, jnp.float64), jnp.asarray(u)))
+    compiled = systems_lib._simulate_block._cache_size()
+    np.testing.assert_array_equal(simulate(system, X0, u, DT), whole)
+    simulate(system, np.stack([X0, -X0]), np.stack([u[:30], u[5:35]]), DT)  # another length, a batch
+    assert systems_lib._simulate_block._cache_size() - compiled <= 1
 
 
 def test_simulate_rejects_bad_shapes():
@@ -112,6 +133,8 @@ def test_simulate_rejects_bad_shapes():
         simulate(system, X0, np.zeros((5, 2)), DT)
     with pytest.raises(ValueError):
         simulate(system, X0, np.zeros((5, 1)), 0.0)
+    with pytest.raises(ValueError, match="same leading"):
+        simulate(system, np.zeros((3, 2)), np.zeros((2, 5, 1)), DT)
 
 
 def _blow_up_drift(x, p):

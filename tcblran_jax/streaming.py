@@ -41,7 +41,7 @@ class Parts(NamedTuple):
 
 def episode_bytes(t: int, n: int, m: int, batch_size: int) -> int:
     """Device bytes of one episode of `t` samples in a `Series` (float32 data, int32 indices)."""
-    return 4 * (t * n + (t + 1) * m + 2 * windows_lib.num_blocks(t, batch_size) * batch_size)
+    return 4 * (t * (n + m) + 2 * windows_lib.num_blocks(t, batch_size) * batch_size)
 
 
 def group_episodes(trajectories, batch_size: int, budget_mb: float | None) -> list[list[int]] | None:

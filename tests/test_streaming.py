@@ -39,7 +39,8 @@ def _budget_mb(episodes_per_part_bytes: int) -> float:
 def test_parts_hold_whole_episodes_in_order_within_half_the_budget():
     dataset = _dataset()
     sizes = [streaming.episode_bytes(t, N, M, BATCH) for t in LENGTHS]
-    assert sizes[0] == 4 * (40 * N + 41 * M + 2 * 40)  # (40 // 8) * 8 windows, a start and an end each
+    one = windows_lib.trajectories_series(dataset.train_trajectories[:1], dataset.scaler, BATCH)
+    assert sizes[0] == sum(a.nbytes for a in one) == 4 * (40 * N + 40 * M + 2 * 40)  # 5 x 8 windows: a start, an end
     assert streaming.group_episodes(dataset.train_trajectories, BATCH, None) is None
     assert streaming.group_episodes(dataset.train_trajectories, BATCH, sum(sizes) / streaming.MB) is None
     groups = streaming.group_episodes(dataset.train_trajectories, BATCH, _budget_mb(sizes[1] + sizes[2]))

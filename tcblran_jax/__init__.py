@@ -1,7 +1,7 @@
 """tcblran-jax: temporally-consistent bilinearly recurrent autoencoders for control systems."""
 
 from importlib import metadata as _metadata
-from typing import TYPE_CHECKING
+import typing as _typing
 
 try:
     __version__ = _metadata.version("tcblran-jax")
@@ -21,7 +21,7 @@ from tcblran_jax.losses import LossWeights, consistency_loss, forward_loss, iden
 from tcblran_jax.model import ModelSpec, decode, encode, init_params, latent_rollout, latent_step, rollout, step_matrix
 from tcblran_jax.systems import SYSTEMS, ControlAffineSystem, make_system, random_control, simulate
 
-if TYPE_CHECKING:  # what a type checker reads; at run time `__getattr__` imports them
+if _typing.TYPE_CHECKING:  # what a type checker reads; at run time `__getattr__` imports them
     from tcblran_jax import control
     from tcblran_jax.control import MPC, Controller, FunctionPlant, Plant, closed_loop, plan
 

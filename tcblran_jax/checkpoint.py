@@ -26,7 +26,6 @@ from tcblran_jax.failures import WriteFailed
 logging.getLogger("absl").setLevel(logging.CRITICAL)
 
 
-
 def _orbax():
     """`orbax.checkpoint`, imported on first use: half a second that a refused command, and every
     tool that reads no checkpoint, does not spend starting."""

@@ -139,8 +139,7 @@ def refuse_bad_input(fn):
         try:
             return fn(*args, **kwargs)
         except KeyboardInterrupt:
-            _exit_one_line(failures.Stopped(signal.SIGINT, "before it finished (a run resumes from its last "
-                                                           "checkpoint with run.resume=true)"))
+            _exit_one_line(failures.Stopped(signal.SIGINT, failures.UNFINISHED))
         except BAD_INPUT as err:
             _exit_one_line(err, EXIT_BAD_INPUT)
         except (failures.RunFailed, failures.WriteFailed, failures.Stopped) as err:

@@ -42,8 +42,12 @@ class StopRequests:
     signum: int | None = None
 
 
+# What a stopped command says of going on: any command, not only a training run, can be stopped.
+UNFINISHED = "before it finished (run it again; a training run resumes from its last checkpoint with run.resume=true)"
+
+
 def _raise_stopped(signum, frame) -> None:
-    raise Stopped(signum, "before it finished (a run resumes from its last checkpoint with run.resume=true)")
+    raise Stopped(signum, UNFINISHED)
 
 
 def stop_on_sigterm() -> None:

@@ -356,6 +356,8 @@ def train(cfg: config_lib.Config, dataset: Dataset, out_dir: str, ckpts: ckpt_li
         state_like = devices_lib.seed_sharded(train_lib.abstract_seeds(step_cfg, cfg.train.seeds, init, stop),
                                               run_plan.mesh)
         first = min(cfg.run.log_every, run_plan.epochs - (ckpts.latest_epoch() or 0))  # a resume's guess
+        log.info("training %d seeds on %d devices for %d epochs (steps per epoch: %d): initialising and compiling",
+                 cfg.train.seeds, run_plan.mesh.size, run_plan.epochs, step_cfg.num_blocks)  # seconds before epoch 1
         with compiled_ahead(chunks, state_like, first) as ahead:
             with clock.phase("init"):
                 state = fresh_state(cfg, step_cfg, init, stop)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import concurrent.futures
 import errno
 import hashlib
+import importlib
 import json
 import logging
 import math
@@ -27,11 +28,9 @@ logging.getLogger("absl").setLevel(logging.CRITICAL)
 
 
 def _orbax():
-    """`orbax.checkpoint`, imported on first use: half a second that a refused command, and every
-    tool that reads no checkpoint, does not spend starting."""
-    import orbax.checkpoint
-
-    return orbax.checkpoint
+    """`orbax.checkpoint`, imported on first use (as `pieces.optimizers._optax`): half a second that
+    a refused command, and every tool that reads no checkpoint, does not spend starting."""
+    return importlib.import_module("orbax.checkpoint")
 
 
 STORAGE_ERRORS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EIO}  # the storage, not the input

@@ -167,7 +167,8 @@ def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, 
 
 def _multisine(key: Array, num_levels: int, input_dim: int) -> Array:
     """`(num_levels, input_dim)` random-phase multisines sampled once per level, peak 1."""
-    cycles = jnp.geomspace(1.0, max(num_levels / 2.0, 1.0), MULTISINE_COMPONENTS, dtype=jnp.float32)  # over the whole signal
+    # over the whole signal
+    cycles = jnp.geomspace(1.0, max(num_levels / 2.0, 1.0), MULTISINE_COMPONENTS, dtype=jnp.float32)
     phases = jax.random.uniform(key, (MULTISINE_COMPONENTS, input_dim), jnp.float32, maxval=2 * jnp.pi)
     t = jnp.arange(num_levels, dtype=jnp.float32) / num_levels
     wave = jnp.sum(jnp.sin(2 * jnp.pi * cycles[None, :, None] * t[:, None, None] + phases[None]), axis=1)
@@ -183,7 +184,7 @@ def interval_step(system: ControlAffineSystem, x: Array, u_k: Array, dt: float, 
     `throw=True`, are), because JAX never puts an executable that holds one in its persistent
     compilation cache; `simulate` raises on the NaN instead.
     """
-    import diffrax  # on first use: a second that a refused command, and every tool that simulates nothing, does not spend
+    import diffrax  # on first use: a second that a refused command, or a tool that simulates nothing, does not spend
 
     term = diffrax.ODETerm(lambda t, x, u_k: system.vector_field(x, u_k))
     sol = diffrax.diffeqsolve(

@@ -165,21 +165,33 @@ def step_matrix(spec: ModelSpec, params: Params, u: jax.Array) -> jax.Array:
 
 def latent_step(spec: ModelSpec, params: Params, z: jax.Array, u: jax.Array) -> jax.Array:
     """One bilinear step `z (..., N_l)`, `u (..., m)` -> `z' (..., N_l)`."""
-    if spec.discretization == "euler":
-        # z A^T + sum_i u_i z B_i^T, as one matmul against the stacked [A; B_1; ...; B_m].
-        ab = jnp.concatenate([params["A"][None], params["B"]], axis=0)  # (1+m, N_l, N_l)
+    return _stepper(spec, params)(z, u)
+
+
+def _stepper(spec: ModelSpec, params: Params):
+    """`latent_step` as a function of `(z, u)`, with what does not depend on them formed once: a
+    scan over this closure keeps the stacked operators out of its loop (XLA re-formed them on every
+    step otherwise, 4x a 20-step rollout's time on CPU)."""
+    if spec.discretization != "euler":
+        return lambda z, u: jnp.einsum("...ij,...j->...i", step_matrix(spec, params, u), z)
+    # z A^T + sum_i u_i z B_i^T, as one matmul against the stacked [A; B_1; ...; B_m].
+    ab = jnp.concatenate([params["A"][None], params["B"]], axis=0)  # (1+m, N_l, N_l)
+
+    def step(z, u):
         zz = jnp.einsum("...j,cij->...ci", z, ab)
         coeff = jnp.concatenate([jnp.ones(u.shape[:-1] + (1,), u.dtype), u], axis=-1)
         return jnp.einsum("...c,...ci->...i", coeff, zz)
-    return jnp.einsum("...ij,...j->...i", step_matrix(spec, params, u), z)
+
+    return step
 
 
 def latent_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array) -> jax.Array:
     """`z0 (..., N_l)` under `u (..., K, m)` -> `(..., K+1, N_l)` with index 0 = `z0` (a `lax.scan`)."""
     u_steps = jnp.moveaxis(u, -2, 0)
+    step = _stepper(spec, params)
 
     def body(z, u_k):
-        z_next = latent_step(spec, params, z, u_k)
+        z_next = step(z, u_k)
         return z_next, z_next
 
     _, zs = jax.lax.scan(body, z0, u_steps)
@@ -189,10 +201,11 @@ def latent_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array)
 def reencoded_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array, every: int) -> jax.Array:
     """Like `latent_rollout`, but the latent state is decoded and re-encoded every `every` steps."""
     u_steps = jnp.moveaxis(u, -2, 0)
+    step = _stepper(spec, params)
 
     def body(carry, u_k):
         z, k = carry
-        z_next = latent_step(spec, params, z, u_k)
+        z_next = step(z, u_k)
         z_next = jnp.where((k + 1) % every == 0, encode(spec, params, decode(spec, params, z_next)), z_next)
         return (z_next, k + 1), z_next
 

@@ -97,6 +97,20 @@ def test_step_matrix_and_latent_step_euler(m):
         np.testing.assert_allclose(zn[i], ref @ z[i], rtol=1e-5, atol=1e-5)
 
 
+
+def test_the_rollout_forms_the_stacked_operators_once_outside_its_loop():
+    """The scan's body multiplies by `[A; B_i]` formed before the loop: formed inside it, XLA on CPU
+    re-forms it on every step (an MPC plan's predicted states took 6x as long)."""
+    spec = _spec(2)
+    params = _params(spec)
+    jaxpr = jax.make_jaxpr(lambda z, u: latent_rollout(spec, params, z, u))(jnp.zeros(4), jnp.zeros((7, 2)))
+    (scan,) = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+    stacked = (3, 4, 4)
+    outside = [e for e in jaxpr.eqns if e.primitive.name == "concatenate" and e.outvars[0].aval.shape == stacked]
+    inside = [e for e in scan.params["jaxpr"].eqns if e.primitive.name == "concatenate"
+              and e.outvars[0].aval.shape == stacked]
+    assert len(outside) == 1 and not inside
+
 @pytest.mark.parametrize("discretization", ["euler", "expm"])
 def test_step_matrix_accepts_batched_inputs(discretization):
     """`step_matrix(u (..., m))` -> `(..., N_l, N_l)` as documented, with no implicit rank promotion;

@@ -168,27 +168,39 @@ def latent_step(spec: ModelSpec, params: Params, z: jax.Array, u: jax.Array) -> 
     return _stepper(spec, params)(z, u)
 
 
-def _stepper(spec: ModelSpec, params: Params):
+def _stepper(spec: ModelSpec, params: Params, inference: bool = False):
     """`latent_step` as a function of `(z, u)`, with what does not depend on them formed once: a
     scan over this closure keeps the stacked operators out of its loop (XLA re-formed them on every
-    step otherwise, 4x a 20-step rollout's time on CPU)."""
+    step otherwise, 4x a 20-step rollout's time on CPU).
+
+    `inference=True` (nothing differentiates it with respect to the parameters) lays the stack out
+    as the CPU's matmul wants it, `[A^T, B_1^T, ...] (N_l, (1+m) N_l)`: the same values, bit for
+    bit, where XLA otherwise transposed a parameter stack on every step (an MPC plan 1.8x slower).
+    Training keeps the einsum: its gradient with respect to the stack rounds differently in the
+    other layout, and the golden test pins the paper's training to the bit."""
     if spec.discretization != "euler":
         return lambda z, u: jnp.einsum("...ij,...j->...i", step_matrix(spec, params, u), z)
     # z A^T + sum_i u_i z B_i^T, as one matmul against the stacked [A; B_1; ...; B_m].
     ab = jnp.concatenate([params["A"][None], params["B"]], axis=0)  # (1+m, N_l, N_l)
+    if inference:
+        ab_t = jnp.moveaxis(ab, -1, 0).reshape(ab.shape[-1], -1)
+        stacked = lambda z: (z @ ab_t).reshape(*z.shape[:-1], *ab.shape[:2])  # noqa: E731
+    else:
+        stacked = lambda z: jnp.einsum("...j,cij->...ci", z, ab)  # noqa: E731
 
     def step(z, u):
-        zz = jnp.einsum("...j,cij->...ci", z, ab)
         coeff = jnp.concatenate([jnp.ones(u.shape[:-1] + (1,), u.dtype), u], axis=-1)
-        return jnp.einsum("...c,...ci->...i", coeff, zz)
+        return jnp.einsum("...c,...ci->...i", coeff, stacked(z))
 
     return step
 
 
-def latent_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array) -> jax.Array:
-    """`z0 (..., N_l)` under `u (..., K, m)` -> `(..., K+1, N_l)` with index 0 = `z0` (a `lax.scan`)."""
+def latent_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array, *,
+                   inference: bool = False) -> jax.Array:
+    """`z0 (..., N_l)` under `u (..., K, m)` -> `(..., K+1, N_l)` with index 0 = `z0` (a `lax.scan`).
+    `inference=True`: the same values, faster where nothing differentiates the parameters (`_stepper`)."""
     u_steps = jnp.moveaxis(u, -2, 0)
-    step = _stepper(spec, params)
+    step = _stepper(spec, params, inference)
 
     def body(z, u_k):
         z_next = step(z, u_k)

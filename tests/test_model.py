@@ -103,13 +103,35 @@ def test_the_rollout_forms_the_stacked_operators_once_outside_its_loop():
     re-forms it on every step (an MPC plan's predicted states took 6x as long)."""
     spec = _spec(2)
     params = _params(spec)
-    jaxpr = jax.make_jaxpr(lambda z, u: latent_rollout(spec, params, z, u))(jnp.zeros(4), jnp.zeros((7, 2)))
-    (scan,) = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
-    stacked = (3, 4, 4)
-    outside = [e for e in jaxpr.eqns if e.primitive.name == "concatenate" and e.outvars[0].aval.shape == stacked]
-    inside = [e for e in scan.params["jaxpr"].eqns if e.primitive.name == "concatenate"
-              and e.outvars[0].aval.shape == stacked]
-    assert len(outside) == 1 and not inside
+    for inference in (False, True):
+        jaxpr = jax.make_jaxpr(lambda z, u: latent_rollout(spec, params, z, u, inference=inference))(
+            jnp.zeros(4), jnp.zeros((7, 2)))
+        (scan,) = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+        stacked = (3, 4, 4)
+        outside = [e for e in jaxpr.eqns if e.primitive.name == "concatenate" and e.outvars[0].aval.shape == stacked]
+        inside = [e for e in scan.params["jaxpr"].eqns if e.primitive.name == "concatenate"
+                  and e.outvars[0].aval.shape == stacked]
+        assert len(outside) == 1 and not inside
+
+
+@pytest.mark.parametrize("shape", [(), (3,)])
+def test_the_inference_rollout_is_the_training_rollout_bit_for_bit(shape):
+    """`inference=True` only lays the operators out for the CPU's matmul: the states and their
+    Jacobian with respect to the inputs (what the MPC uses) are the same bits."""
+    spec = ModelSpec(obs_dim=5, input_dim=2, latent_dim=40, hidden=8, depth=2)
+    params = _params(spec, seed=5, b_scale=0.05)
+    rng = np.random.default_rng(1)
+    z0 = jnp.asarray(rng.normal(size=(*shape, 40)), jnp.float32)
+    u = jnp.asarray(rng.uniform(-1, 1, size=(*shape, 9, 2)), jnp.float32)
+    def states_and_jacobian(inference):
+        roll = jax.jit(lambda u: latent_rollout(spec, params, z0, u, inference=inference))
+        return roll(u), jax.jacfwd(roll)(u)
+
+    reference, fast = states_and_jacobian(False), states_and_jacobian(True)
+    for a, b in zip(reference, fast):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(jnp.max(jnp.abs(reference[1]))) > 1e-3  # the inputs move the states
+
 
 @pytest.mark.parametrize("discretization", ["euler", "expm"])
 def test_step_matrix_accepts_batched_inputs(discretization):

@@ -66,7 +66,7 @@ def _learned_states(static, p, y, u):
     if reencode_every is not None:  # re-encoding needs the whole observation
         y_hat = model_lib.rollout(spec, p["net"], y_scaled, u, reencode_every=reencode_every)
         return ((y_hat + 1.0) * _row(p["span"]) / 2.0 + _row(p["low"])) @ p["basis"]
-    z = model_lib.latent_rollout(spec, p["net"], model_lib.encode(spec, p["net"], y_scaled), u)
+    z = model_lib.latent_rollout(spec, p["net"], model_lib.encode(spec, p["net"], y_scaled), u, inference=True)
     return jax.vmap(lambda zk: _head(head_spec, p, zk))(z)
 
 
@@ -77,7 +77,7 @@ def _learned_jacobian(static, p, y, u):
     decoder, several times the work (docs/control_study.md §3)."""
     spec, head_spec, _ = static
     z0 = model_lib.encode(spec, p["net"], _scaled(p, y))
-    rollout = lambda v: model_lib.latent_rollout(spec, p["net"], z0, v)  # noqa: E731
+    rollout = lambda v: model_lib.latent_rollout(spec, p["net"], z0, v, inference=True)  # noqa: E731
     dz, z = jax.jacfwd(lambda v: (rollout(v),) * 2, has_aux=True)(u.astype(jnp.float32))  # (H+1, N_l, H, m)
     head = lambda zk: _head(head_spec, p, zk)  # noqa: E731
     x = jax.vmap(head)(z)

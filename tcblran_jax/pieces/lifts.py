@@ -161,6 +161,9 @@ def monomials(x, degree: int):
         return blocks[0]
     blocks.append(x)
     for d in range(2, degree + 1):
-        terms = list(itertools.combinations_with_replacement(range(r), d))
-        blocks.append(jnp.stack([math.prod(x[..., i] for i in t) for t in terms], axis=-1))
+        terms = np.array(list(itertools.combinations_with_replacement(range(r), d)))  # (T, d)
+        term = x[..., terms[:, 0]]  # the product of each term's factors, left to right, one gather each:
+        for k in range(1, d):  # one small program where a product per term was hundreds of scalar ops
+            term = term * x[..., terms[:, k]]
+        blocks.append(term)
     return jnp.concatenate(blocks, axis=-1)

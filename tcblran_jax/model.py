@@ -171,7 +171,7 @@ def latent_step(spec: ModelSpec, params: Params, z: jax.Array, u: jax.Array) -> 
 def _stepper(spec: ModelSpec, params: Params, inference: bool = False):
     """`latent_step` as a function of `(z, u)`, with what does not depend on them formed once: a
     scan over this closure keeps the stacked operators out of its loop (XLA re-formed them on every
-    step otherwise, 4x a 20-step rollout's time on CPU).
+    step otherwise: an MPC plan's predicted states took 6x as long on CPU).
 
     `inference=True` (nothing differentiates it with respect to the parameters) lays the stack out
     as the CPU's matmul wants it, `[A^T, B_1^T, ...] (N_l, (1+m) N_l)`: the same values, bit for

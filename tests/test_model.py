@@ -97,7 +97,6 @@ def test_step_matrix_and_latent_step_euler(m):
         np.testing.assert_allclose(zn[i], ref @ z[i], rtol=1e-5, atol=1e-5)
 
 
-
 def test_the_rollout_forms_the_stacked_operators_once_outside_its_loop():
     """The scan's body multiplies by `[A; B_i]` formed before the loop: formed inside it, XLA on CPU
     re-forms it on every step (an MPC plan's predicted states took 6x as long)."""
@@ -123,6 +122,7 @@ def test_the_inference_rollout_is_the_training_rollout_bit_for_bit(shape):
     rng = np.random.default_rng(1)
     z0 = jnp.asarray(rng.normal(size=(*shape, 40)), jnp.float32)
     u = jnp.asarray(rng.uniform(-1, 1, size=(*shape, 9, 2)), jnp.float32)
+
     def states_and_jacobian(inference):
         roll = jax.jit(lambda u: latent_rollout(spec, params, z0, u, inference=inference))
         return roll(u), jax.jacfwd(roll)(u)

@@ -210,10 +210,11 @@ def latent_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array,
     return jnp.concatenate([z0[..., None, :], jnp.moveaxis(zs, 0, -2)], axis=-2)
 
 
-def reencoded_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array, every: int) -> jax.Array:
+def reencoded_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array, every: int, *,
+                      inference: bool = False) -> jax.Array:
     """Like `latent_rollout`, but the latent state is decoded and re-encoded every `every` steps."""
     u_steps = jnp.moveaxis(u, -2, 0)
-    step = _stepper(spec, params)
+    step = _stepper(spec, params, inference)
 
     def body(carry, u_k):
         z, k = carry
@@ -230,12 +231,14 @@ def rollout(spec: ModelSpec, params: Params, y0: jax.Array, u: jax.Array, *,
     """Open-loop prediction: scaled `y0 (..., n)` under `u (..., K, m)` -> `(..., K+1, n)`.
 
     Index 0 is the reconstruction of `y0`. `reencode_every=r` decodes and re-encodes the latent
-    state every r steps (`None`, the paper's rollout, never does).
+    state every r steps (`None`, the paper's rollout, never does). Prediction, not training (whose
+    losses call `latent_rollout`): its latent steps take the inference layout (`_stepper`), the
+    same values; a 250-step prediction of one state by 10 seeds took 8x as long without it.
     """
     z0 = encode(spec, params, y0)
     if reencode_every is not None:
-        return decode(spec, params, reencoded_rollout(spec, params, z0, u, reencode_every))
-    return decode(spec, params, latent_rollout(spec, params, z0, u))
+        return decode(spec, params, reencoded_rollout(spec, params, z0, u, reencode_every, inference=True))
+    return decode(spec, params, latent_rollout(spec, params, z0, u, inference=True))
 
 
 def rollout_seeds(spec: ModelSpec, params: Params, y0: jax.Array, u: jax.Array, *,

@@ -14,13 +14,12 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from tcblran_jax import model as model_lib
 from tcblran_jax import peers
 from tcblran_jax.config import ConfigError
 from tcblran_jax.learned import LearnedModel, ensemble_choice, ensemble_of
-from tcblran_jax.peers.models import _dictionary_plan
+from tcblran_jax.pieces.lifts import monomials
 from tcblran_jax.systems import ControlAffineSystem
 
 
@@ -151,26 +150,16 @@ def learned_predictor(model: LearnedModel, state_basis, ensemble: str | None = N
 # ---------------------------------------------------------------- the classical peers
 
 
-def _dictionary(z, plan):
-    """`peers.models.monomial_dictionary` of one `z (r,)`, in JAX."""
-    blocks, current = [jnp.ones((1,), z.dtype), z], z
-    for parents, variables in plan:
-        current = current[np.asarray(parents)] * z[np.asarray(variables)]
-        blocks.append(current)
-    return jnp.concatenate(blocks)
-
-
 def _edmd_states(static, p, y, u):
     degree, rank, bilinear, relift = static
-    plan = tuple((tuple(a), tuple(b)) for a, b in _dictionary_plan(rank, degree))
     z0 = (y - p["mean"]) @ p["pca"] / p["scale"]
 
     def step(psi, u_k):
         nxt = p["A"] @ psi + (jnp.einsum("m,mjq,q->j", u_k, p["B"], psi) if bilinear else p["B"] @ u_k)
         z = nxt[1 : 1 + rank]
-        return (_dictionary(z, plan) if relift else nxt), z
+        return (monomials(z, degree) if relift else nxt), z
 
-    _, zs = jax.lax.scan(step, _dictionary(z0, plan), u)
+    _, zs = jax.lax.scan(step, monomials(z0, degree), u)  # the dictionary of `peers.monomial_dictionary`
     z_all = jnp.concatenate([z0[None], zs])
     return (p["mean"][None] + (z_all @ p["pca"].T) * p["scale"]) @ p["basis"]
 

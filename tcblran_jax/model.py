@@ -210,6 +210,30 @@ def latent_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array,
     return jnp.concatenate([z0[..., None, :], jnp.moveaxis(zs, 0, -2)], axis=-2)
 
 
+def latent_sensitivities(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One latent rollout `z0 (N_l,)` under `u (K, m)` and its input sensitivities: `(z (K+1, N_l),
+    dz/du (K+1, N_l, K, m))`; Euler steps only (`z' = M(u) z`, `M(u) = A~ + sum_i u_i B~_i`).
+
+    Written out, where `jax.jacfwd` of `latent_rollout` would do: the forward sensitivity recursion
+    `T_{k+1} = M(u_k) T_k + (B~ z_k) e_k^T` multiplies the K m tangents by one `N_l x N_l` matrix
+    per step; forward mode through the stacked step multiplies them by `[A~; B~_i]`, (1+m) times
+    the work. The states are `latent_rollout(..., inference=True)`'s, bit for bit."""
+    z = latent_rollout(spec, params, z0, u, inference=True)
+    steps, m = u.shape
+    size = z0.shape[-1]
+    bz = jnp.einsum("mij,kj->kim", params["B"], z[:-1])  # (K, N_l, m): d z_{k+1} / d u_k
+
+    def body(t, inputs):
+        k, u_k, bz_k = inputs
+        t_next = (step_matrix(spec, params, u_k) @ t.reshape(size, steps * m)).reshape(size, steps, m)
+        t_next = t_next.at[:, k].add(bz_k)
+        return t_next, t_next
+
+    t0 = jnp.zeros((size, steps, m), z.dtype)
+    _, ts = jax.lax.scan(body, t0, (jnp.arange(steps), u, bz))
+    return z, jnp.concatenate([t0[None], ts])
+
+
 def reencoded_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array, every: int, *,
                       inference: bool = False) -> jax.Array:
     """Like `latent_rollout`, but the latent state is decoded and re-encoded every `every` steps."""

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from tcblran_jax.model import ModelSpec, decode, encode, init_params, latent_rollout, latent_step, rollout, step_matrix
+from tcblran_jax.model import (ModelSpec, decode, encode, init_params, latent_rollout, latent_sensitivities, latent_step,
+                               rollout, step_matrix)
 
 
 def _np_mlp(layers, x, depth):
@@ -131,6 +132,34 @@ def test_the_inference_rollout_is_the_training_rollout_bit_for_bit(shape):
     for a, b in zip(reference, fast):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert float(jnp.max(jnp.abs(reference[1]))) > 1e-3  # the inputs move the states
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_latent_sensitivities_are_the_products_of_the_step_matrices(m):
+    """`latent_sensitivities` (the MPC's Jacobian) against the closed form in float64 NumPy:
+    `dz_k / du_{j,i} = M(u_{k-1}) ... M(u_{j+1}) B_i z_j` for `j < k`, zero for `j >= k`; its
+    states are the inference rollout's, bit for bit."""
+    spec = ModelSpec(obs_dim=5, input_dim=m, latent_dim=30, hidden=8, depth=2)
+    params = _params(spec, seed=m, b_scale=0.05)
+    rng = np.random.default_rng(m)
+    z0 = jnp.asarray(rng.normal(size=30), jnp.float32)
+    u = jnp.asarray(rng.uniform(-1, 1, size=(9, m)), jnp.float32)
+    z, dz = latent_sensitivities(spec, params, z0, u)
+    np.testing.assert_array_equal(np.asarray(z), np.asarray(latent_rollout(spec, params, z0, u, inference=True)))
+    a, b, u64 = (np.asarray(x, np.float64) for x in (params["A"], params["B"], u))
+    mats = [a + np.einsum("i,ijk->jk", u64[k], b) for k in range(9)]
+    zs = [np.asarray(z0, np.float64)]
+    for mat in mats:
+        zs.append(mat @ zs[-1])
+    expected = np.zeros((10, 30, 9, m))
+    for j in range(9):
+        for i in range(m):
+            t = b[i] @ zs[j]
+            for k in range(j + 1, 10):
+                expected[k, :, j, i] = t
+                t = mats[k] @ t if k < 9 else t
+    np.testing.assert_allclose(np.asarray(dz), expected, rtol=1e-4, atol=1e-5 * np.abs(expected).max())
+    assert np.abs(expected).max() > 1e-2  # the inputs move the states
 
 
 @pytest.mark.parametrize("discretization", ["euler", "expm"])

@@ -3,8 +3,6 @@ the user's folder, trained and read back."""
 
 import sys
 
-import pytest
-
 from tests.test_readme import ROOT, python_blocks
 
 EXTENDING = ROOT / "docs" / "extending.md"

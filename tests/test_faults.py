@@ -309,7 +309,6 @@ def test_28_09_sigterm_checkpoints_then_exits_143_in_one_line_and_resumes_bit_id
 
 
 def test_28_09_sigterm_from_the_command_line_is_one_line_and_exit_143(tmp_path):
-    import signal
     import subprocess
     import sys
 

@@ -212,12 +212,17 @@ def latent_rollout(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array,
 
 def latent_sensitivities(spec: ModelSpec, params: Params, z0: jax.Array, u: jax.Array) -> tuple[jax.Array, jax.Array]:
     """One latent rollout `z0 (N_l,)` under `u (K, m)` and its input sensitivities: `(z (K+1, N_l),
-    dz/du (K+1, N_l, K, m))`; Euler steps only (`z' = M(u) z`, `M(u) = A~ + sum_i u_i B~_i`).
+    dz/du (K+1, N_l, K, m))`; the states are `latent_rollout(..., inference=True)`'s, bit for bit.
 
-    Written out, where `jax.jacfwd` of `latent_rollout` would do: the forward sensitivity recursion
-    `T_{k+1} = M(u_k) T_k + (B~ z_k) e_k^T` multiplies the K m tangents by one `N_l x N_l` matrix
-    per step; forward mode through the stacked step multiplies them by `[A~; B~_i]`, (1+m) times
-    the work. The states are `latent_rollout(..., inference=True)`'s, bit for bit."""
+    Euler steps (`z' = M(u) z`, `M(u) = A~ + sum_i u_i B~_i`) write the forward sensitivity
+    recursion out, where `jax.jacfwd` of `latent_rollout` would do: `T_{k+1} = M(u_k) T_k +
+    (B~ z_k) e_k^T` multiplies the K m tangents by one `N_l x N_l` matrix per step; forward mode
+    through the stacked step multiplies them by `[A~; B~_i]`, (1+m) times the work. Other
+    discretisations (`expm`) take `jax.jacfwd`."""
+    if spec.discretization != "euler":
+        rollout = lambda v: latent_rollout(spec, params, z0, v, inference=True)  # noqa: E731
+        dz, z = jax.jacfwd(lambda v: (rollout(v),) * 2, has_aux=True)(u)
+        return z, dz
     z = latent_rollout(spec, params, z0, u, inference=True)
     steps, m = u.shape
     size = z0.shape[-1]

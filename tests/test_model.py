@@ -162,6 +162,26 @@ def test_latent_sensitivities_are_the_products_of_the_step_matrices(m):
     assert np.abs(expected).max() > 1e-2  # the inputs move the states
 
 
+def test_latent_sensitivities_of_the_expm_step_are_its_central_differences():
+    """The expm discretisation's sensitivities (`jax.jacfwd` there) against central differences of
+    the rollout in float64."""
+    spec = _spec(2, "expm")
+    rng = np.random.default_rng(3)
+    with jax.enable_x64(True):
+        params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), _params(spec, seed=3))
+        z0, u = jnp.asarray(rng.normal(size=4)), jnp.asarray(rng.uniform(-1, 1, size=(5, 2)))
+        z, dz = latent_sensitivities(spec, params, z0, u)
+        np.testing.assert_array_equal(np.asarray(z), np.asarray(latent_rollout(spec, params, z0, u, inference=True)))
+        h, fd = 1e-6, np.zeros((6, 4, 5, 2))
+        for j in range(5):
+            for i in range(2):
+                e = jnp.zeros_like(u).at[j, i].set(h)
+                fd[:, :, j, i] = (np.asarray(latent_rollout(spec, params, z0, u + e))
+                                  - np.asarray(latent_rollout(spec, params, z0, u - e))) / (2 * h)
+    np.testing.assert_allclose(np.asarray(dz), fd, rtol=1e-6, atol=1e-8)
+    assert np.abs(fd).max() > 1e-2
+
+
 @pytest.mark.parametrize("discretization", ["euler", "expm"])
 def test_step_matrix_accepts_batched_inputs(discretization):
     """`step_matrix(u (..., m))` -> `(..., N_l, N_l)` as documented, with no implicit rank promotion;

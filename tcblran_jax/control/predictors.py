@@ -76,11 +76,7 @@ def _learned_jacobian(static, p, y, u):
     decoder, several times the work (docs/control_study.md §3)."""
     spec, head_spec, _ = static
     z0 = model_lib.encode(spec, p["net"], _scaled(p, y))
-    if spec.discretization == "euler":  # (H+1, N_l), (H+1, N_l, H, m)
-        z, dz = model_lib.latent_sensitivities(spec, p["net"], z0, u.astype(jnp.float32))
-    else:
-        rollout = lambda v: model_lib.latent_rollout(spec, p["net"], z0, v, inference=True)  # noqa: E731
-        dz, z = jax.jacfwd(lambda v: (rollout(v),) * 2, has_aux=True)(u.astype(jnp.float32))
+    z, dz = model_lib.latent_sensitivities(spec, p["net"], z0, u.astype(jnp.float32))  # (H+1, N_l, H, m)
     head = lambda zk: _head(head_spec, p, zk)  # noqa: E731
     x = jax.vmap(head)(z)
     return x, jnp.einsum("kdl,klhm->kdhm", jax.vmap(jax.jacrev(head))(z), dz)  # dhead (H+1, d, N_l)

@@ -25,6 +25,7 @@ from tcblran_jax.choices import Split
 from tcblran_jax.control import MPC, Solver, Task
 from tcblran_studies import control as study_lib
 from tcblran_studies import control_report
+from tcblran_studies.control_choice import Choice
 
 log = logging.getLogger("tcblran_jax")
 _MPC = {f.name: f.default for f in dataclasses.fields(MPC)}  # the controller's defaults, one source
@@ -47,6 +48,9 @@ class ControlSettings:
     num_ics: Optional[int] = None  # the first N initial states of the split (None: all 30)
     steps: Optional[int] = None  # control steps (None: the test trajectories' length)
     seeds: Optional[int] = None  # the first S model seeds controlled one by one (None: all)
+    choose: bool = False  # per seed, the blend of its initial and trained parameters that controls the validation states best
+    choose_blend: list[float] = dataclasses.field(default_factory=lambda: list(Choice.blend))  # 0: initial, 1: trained
+    choose_ics: int = Choice.ics  # the validation split's last N initial states choose (docs/control_learning.md §6)
 
 
 @dataclasses.dataclass
@@ -65,8 +69,9 @@ def setting(c: ControlSettings, train_u_max: float) -> study_lib.Setting:
     """The study's setting from the command's `control` section."""
     check_counts(c, ("num_ics", "steps", "seeds"), prefix="control.", null_means="all")
     mpc = MPC(**{k: getattr(c, k) for k in _MPC if k != "u_max"}, u_max=train_u_max if c.u_max is None else c.u_max)
+    choice = Choice(tuple(c.choose_blend), c.choose_ics) if c.choose else None
     return study_lib.Setting(Task(c.task), mpc, snr_db=c.snr_db, num_ics=c.num_ics, steps=c.steps, seeds=c.seeds,
-                             split=Split(c.split))
+                             split=Split(c.split), choice=choice)
 
 
 def run(cfg) -> tuple[list[str], str]:

@@ -4,7 +4,9 @@ plant, scored against doing nothing (the `experiments.control` command).
 Controllers: `oracle` (MPC on the true dynamics, the upper bound), `edmdc` and `bilinear_edmd`
 (MPC on the classical Koopman predictors fitted on the run's training data), the run's model per
 seed (named as the model) and, for a run that predicts with a seed ensemble, that ensemble
-(`<model>_<ensemble>`), and `none` (u = 0).
+(`<model>_<ensemble>`), and `none` (u = 0). With `Setting.choice`, each seed's controller is the one
+chosen by closed loops on validation states (`control_choice`), named `<model>_chosen`, in place of
+the seed's trained model.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from tcblran_jax.control.mpc import MPC, plan
 from tcblran_jax.evaluate import json_list, stats
 from tcblran_jax.learned import LearnedModel
 from tcblran_jax.loading import from_run, read_results
+from tcblran_studies.control_choice import Choice, check_disjoint, choose, initial_params
 
 _plan = jax.jit(plan, static_argnums=0)  # one compile per controller shape, across runs
 
@@ -47,6 +50,7 @@ class Setting:
     timed_solves: int = 50
     split: Split = Split.test  # whose trajectories give the initial states and references
     anchors: bool = True  # run the oracle and the classical peers (a grid runs them once per training data)
+    choice: Choice | None = None  # each seed's controller chosen by validation closed loops (`<model>_chosen`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +63,7 @@ class Problem:
     controllers: dict  # name -> Predictor
     info: dict
     model: LearnedModel
+    choice: dict | None = None  # the choice's record, where the setting makes one
 
 
 def problem(run_dir: str, setting: Setting, allowed_targets=()) -> Problem:
@@ -74,15 +79,48 @@ def problem(run_dir: str, setting: Setting, allowed_targets=()) -> Problem:
     if model.input_dim != system.input_dim:
         raise ConfigError(f"the model of {run_dir!r} has {model.input_dim} inputs, the plant {system.name!r} "
                           f"{system.input_dim}")
-    eval_x = dataset.eval_y @ dataset.state_basis
-    eval_x = eval_x[: setting.num_ics, : None if setting.steps is None else setting.steps + 1]
-    reference = control_lib.reference(setting.task, system, eval_x)
-    noise_std = 0.0 if setting.snr_db is None else float(np.sqrt(data_lib.noise_variance(dataset.eval_y, setting.snr_db)))
-    plant = control_lib.Plant(system, dataset.state_basis, dataset.dt, noise_std=noise_std)
+    held = None if setting.choice is None else choice_states(results, dataset, setting, allowed_targets)
+    plant, x0, reference = task_states(dataset, system, setting, slice(setting.num_ics))
     info = {"run_dir": os.path.abspath(run_dir), "system": cfg.system.name, "noise": cfg.noise.name,
             "model": cfg.model.name, "experiment": cfg.experiment, "train_u_max": cfg.system.u_max}
     found = controllers(dataset, system, model, cfg, setting.seeds, setting.anchors)
-    return Problem(plant, eval_x[:, 0], reference, found, info, model)
+    if held is None:
+        return Problem(plant, x0, reference, found, info, model)
+    chosen, record = chosen_model(results, dataset, held, system, model, setting, allowed_targets)
+    found.pop(cfg.model.name)
+    found[f"{cfg.model.name}_chosen"] = control_lib.learned_predictor(chosen, dataset.state_basis)
+    return Problem(plant, x0, reference, found, info, model, record)
+
+
+def task_states(dataset, system, setting: Setting, rows: slice) -> tuple:
+    """The plant, the initial states and the reference of `setting`'s task from the `rows` of
+    `dataset`'s evaluation trajectories."""
+    eval_x = dataset.eval_y @ dataset.state_basis
+    eval_x = eval_x[rows, : None if setting.steps is None else setting.steps + 1]
+    reference = control_lib.reference(setting.task, system, eval_x)
+    noise_std = 0.0 if setting.snr_db is None else float(np.sqrt(data_lib.noise_variance(dataset.eval_y, setting.snr_db)))
+    return control_lib.Plant(system, dataset.state_basis, dataset.dt, noise_std=noise_std), eval_x[:, 0], reference
+
+
+def choice_states(results: dict, dataset, setting: Setting, allowed_targets):
+    """The validation dataset the choice's states come from, refused where they are too few or
+    where the study scores them too (before anything is computed on them)."""
+    split = Split.validation
+    held = dataset if setting.split == split else run_lib.rebuild_dataset(results, str(split), allowed_targets)
+    check_disjoint(setting.choice, held.eval_y.shape[0], setting.num_ics, setting.split == split)
+    return held
+
+
+def chosen_model(results: dict, dataset, held, system, model: LearnedModel, setting: Setting, allowed_targets) -> tuple:
+    """The studied seeds' parameters chosen by closed loops on the last `choice.ics` states of the
+    validation dataset `held` (`control_choice`), and the choice's record with its wall time."""
+    start = time.perf_counter()
+    available = held.eval_y.shape[0]
+    validation = task_states(held, system, setting, slice(available - setting.choice.ics, None))
+    initial = initial_params(results, dataset, model, allowed_targets)
+    chosen, record = choose(setting.choice, setting.mpc, setting.task, model, initial,
+                            seed_members(model, setting.seeds), validation)
+    return chosen, record | {"split": str(Split.validation), "wall_s": time.perf_counter() - start}
 
 
 def controllers(dataset, system, model, cfg, seeds: int | None, anchors: bool = True) -> dict:
@@ -143,7 +181,7 @@ def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
     note = divergence_note(prob.model)
     if note:
         logging.getLogger("tcblran_jax").warning("%s: %s", run_dir, note)
-    return {"run": prob.info | {"diverged": note}, "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
+    return {"run": prob.info | {"diverged": note}, **({} if prob.choice is None else {"choice": prob.choice}), "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
             "snr_db": setting.snr_db, "split": str(setting.split), "anchors": setting.anchors, "num_ics": int(prob.x0.shape[0]), "steps": steps,
             "methods": methods, "wall_s": time.perf_counter() - t0,
             "backend": jax.default_backend()}, trajectories, prob.reference

@@ -1,7 +1,8 @@
 """The control grid: every trained run of a reproduction folder on every task, and one table.
 
 Layout: `OUT/<regime>/runs/<run>` (trained by `experiments.reproduce`), `OUT/<regime>/control/
-<run>_<task>/` (one study each, skipped when its `control.json` exists: the grid resumes), and
+<run>_<task>/` (one study each, skipped when its `control.json` exists: the grid resumes; with
+`control.choose=true`, `<run>_<task>_chosen/`), and
 `OUT/control_summary.json` / `.md`.
 """
 
@@ -36,8 +37,10 @@ def run_dirs(out: str, regime: str, systems, noises) -> list[str]:
     return found
 
 
-def study_dir(out: str, regime: str, run_dir: str, task: str) -> str:
-    return os.path.join(out, regime, "control", f"{os.path.basename(run_dir)}_{task}")
+def study_dir(out: str, regime: str, run_dir: str, task: str, chosen: bool = False) -> str:
+    """A study's folder; a study with the closed-loop choice (`control.choose`) has its own, beside
+    the run's plain study."""
+    return os.path.join(out, regime, "control", f"{os.path.basename(run_dir)}_{task}{'_chosen' if chosen else ''}")
 
 
 def run_studies(out: str, regime: str, task: str, run_dirs_: list[str], make_setting, log=print) -> None:
@@ -50,10 +53,10 @@ def run_studies(out: str, regime: str, task: str, run_dirs_: list[str], make_set
         data = json.dumps([cfg[k] for k in DATA_SECTIONS], sort_keys=True)
         first = data not in anchored
         anchored.add(data)
-        target = study_dir(out, regime, run_dir, task)
+        setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=first)
+        target = study_dir(out, regime, run_dir, task, chosen=setting.choice is not None)
         if os.path.isfile(os.path.join(target, control_report.RESULTS)):
             continue
-        setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=first)
         results, trajectories, reference = study_lib.study(run_dir, setting)
         results["regime"] = regime
         control_report.write_study(target, results, trajectories, reference)

@@ -30,6 +30,7 @@ from tcblran_studies.tables import fmt, markdown_table
 CANDIDATES = ("classical_ft", "classical_b", "classical_xcorr", "classical_lstsq", "tcblran_h20")  # conf/experiment
 BASE = "tcblran"  # competes too
 ANCHOR = "edmdc"
+CHOSEN = "_chosen"  # a candidate studied with control.choose=true: its seeds' runs are its model's
 MARGIN = 0.01
 RESULTS = "selection"  # the files' stem: selection.json, selection.md
 
@@ -73,7 +74,8 @@ def choose(ratios: dict, errors: dict) -> dict:
     """The rule: every candidate's overall score and prediction error, the ranking and the choice."""
     cells = sorted({cell for per in ratios.values() for cell in per})
     scores = {name: _geometric_mean(per.get(cell, math.inf) for cell in cells) for name, per in ratios.items()}
-    prediction = {name: _geometric_mean(errors.get(name, {}).values()) for name in ratios}
+    trained = lambda name: errors.get(name, errors.get(name.removesuffix(CHOSEN), {}))  # noqa: E731  (its runs)
+    prediction = {name: _geometric_mean(trained(name).values()) for name in ratios}
     ranked = sorted(scores, key=lambda n: (scores[n], prediction[n]))
     best = ranked[0]
     close = [n for n in ranked if scores[n] <= scores[best] * (1 + MARGIN)]

@@ -8,6 +8,7 @@ import os
 import pathlib
 import shutil
 
+import jax
 import numpy as np
 import pytest
 from omegaconf import OmegaConf
@@ -16,12 +17,16 @@ from experiments import control as command
 from experiments import control_grid as grid_command
 from experiments import control_iterations as iterations_command
 from tcblran_jax import config as config_lib
+from tcblran_jax import model as model_lib
 from tcblran_jax import run as run_lib
+from tcblran_jax import train as train_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.choices import Split
 from tcblran_jax.control import MPC, Task
+from tcblran_jax.loading import read_results
 from tcblran_studies import control as study_lib
 from tcblran_studies import control_grid, control_iterations, control_report
+from tcblran_studies.control_choice import Choice, initial_params
 
 from helpers import cli
 
@@ -145,3 +150,29 @@ def test_bad_iteration_study_arguments_are_refused(overrides, needle):
     cfg = OmegaConf.merge(OmegaConf.structured(iterations_command.ControlIterationsConfig), {"runs": ["r"]}, overrides)
     with pytest.raises(ConfigError, match=needle):
         iterations_command.run(cfg)
+
+
+@pytest.mark.slow  # the module's run fixture, and closed loops of three controllers
+def test_the_chosen_controller_is_its_seeds_best_candidate_on_the_validation_states(run_dir):
+    base = dict(num_ics=2, steps=4, seeds=2, anchors=False)
+    plain = study_lib.study(run_dir, study_lib.Setting(Task.track, MPC(horizon=3), **base))[0]
+    trained = study_lib.study(run_dir, study_lib.Setting(Task.track, MPC(horizon=3), **base,
+                                                         choice=Choice(blend=(1.0,), ics=3)))[0]
+    assert list(trained["methods"]) == ["none", "tcblran_median", "tcblran_chosen"]  # in place of the seeds' own
+    assert trained["methods"]["tcblran_chosen"]["per_ic"] == plain["methods"]["tcblran"]["per_ic"]  # weight 1: trained
+    prob = study_lib.problem(run_dir, study_lib.Setting(Task.track, MPC(horizon=3), **base, choice=Choice((0.0, 1.0), 3)))
+    errors = np.asarray(prob.choice["validation_relative_to_none"])
+    assert errors.shape == (2, 2) and prob.choice["ics"] == 3 and prob.choice["members"] == [0, 1]
+    assert prob.choice["chosen_blend"] == [[0.0, 1.0][k] for k in np.argmin(errors, axis=1)]
+    # the initial parameters derived again are what the seeds' keys draw (eager: its random draws round apart)
+    results = read_results(run_dir)
+    cfg = run_lib.recorded_config(results)
+    dataset = run_lib.build_dataset(cfg)
+    spec, start = run_lib.fitted_model(cfg, dataset)
+    initial = initial_params(results, dataset, prob.model)
+    init_keys, _ = train_lib.seed_keys(cfg.train.seed, cfg.train.seeds)
+    for s in range(cfg.train.seeds):
+        with jax.disable_jit():
+            reference = model_lib.init_params(spec, init_keys[s], start.data, start.fitted)
+        for got, want in zip(jax.tree.leaves(initial), jax.tree.leaves(reference)):
+            np.testing.assert_allclose(np.asarray(got[s]), np.asarray(want), rtol=1e-5, atol=1e-6)

@@ -61,8 +61,9 @@ def initial_params(results: dict, dataset, model: LearnedModel, allowed_targets=
     cfg = run_lib.recorded_config(results, allowed_targets)
     spec, start = run_lib.fitted_model(cfg, dataset)
     if spec != model.spec:
-        raise ConfigError(f"{results['config'].get('experiment')!r}: the run's pieces, fitted again on its data, differ "
-                          "from the ones it recorded: its initial parameters cannot be derived again")
+        raise ConfigError("the run's pieces, fitted again on its training data, differ from the ones it recorded (a "
+                          "run of another version of this package?): control.choose cannot derive its initial "
+                          "parameters; study it without control.choose")
     state = trainer_lib.fresh_state(cfg, run_lib.step_config(cfg, dataset, spec), start)
     return jax.tree.map(jnp.asarray, state.params)
 

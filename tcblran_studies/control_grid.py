@@ -14,6 +14,7 @@ import json
 import os
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax.config import ConfigError
 from tcblran_jax.loading import read_results
 from tcblran_studies import control as study_lib
 from tcblran_studies import control_report
@@ -43,10 +44,56 @@ def study_dir(out: str, regime: str, run_dir: str, task: str, chosen: bool = Fal
     return os.path.join(out, regime, "control", f"{os.path.basename(run_dir)}_{task}{'_chosen' if chosen else ''}")
 
 
+def setting_record(setting: study_lib.Setting) -> dict:
+    """What a study's `control.json` says of its setting, in its JSON form: what a reused study must match."""
+    choice = None if setting.choice is None else {"blend": list(setting.choice.blend), "ics": setting.choice.ics}
+    return json.loads(json.dumps({"task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
+                                  "snr_db": setting.snr_db, "split": str(setting.split), "choice": choice}))
+
+
+def recorded_setting(study: dict) -> dict:
+    """`setting_record`'s fields as a finished study recorded them."""
+    choice = study.get("choice")
+    return {"task": study["task"], "mpc": study["mpc"], "snr_db": study.get("snr_db"),
+            "split": study.get("split", "test"),
+            "choice": None if choice is None else {"blend": choice["blend"], "ics": choice["ics"]}}
+
+
+def check_existing(out: str, regime: str, task: str, run_dirs_: list[str], make_setting) -> None:
+    """Refuse, before anything runs, a finished study the grid would reuse that was made with other
+    control settings than these (the grid resumes by folder name; it would mix settings silently)."""
+    for run_dir in run_dirs_:
+        setting = make_setting(task, float(read_results(run_dir)["config"]["system"]["u_max"]))
+        path = os.path.join(study_dir(out, regime, run_dir, task, chosen=setting.choice is not None),
+                            control_report.RESULTS)
+        if not os.path.isfile(path):
+            continue
+        with open(path) as f:
+            got = recorded_setting(json.load(f))
+        differ = _first_difference(got, setting_record(setting))
+        if differ is not None:
+            key, was, asked = differ
+            raise ConfigError(f"{path} was made with {key}={was}, this command asks {asked}: give another out= (a "
+                              f"finished study is reused, not made again)")
+
+
+def _first_difference(got, want, prefix: str = ""):
+    """`(dotted key, recorded value, asked value)` of the first field that differs, or None."""
+    if isinstance(got, dict) and isinstance(want, dict):
+        for key in want:
+            found = _first_difference(got.get(key), want[key], f"{prefix}{key}.")
+            if found is not None:
+                return found
+        return None
+    return None if got == want else (prefix.rstrip("."), got, want)
+
+
 def run_studies(out: str, regime: str, task: str, run_dirs_: list[str], make_setting, log=print) -> None:
     """Study each run on `task` (in this process: runs of one shape share compiled loops). The
     oracle and the classical peers depend only on the training data, so they run in the first
-    study of each group of runs trained on the same data, not in every one."""
+    study of each group of runs trained on the same data, not in every one. A finished study is
+    reused where its settings are these (`check_existing`)."""
+    check_existing(out, regime, task, run_dirs_, make_setting)
     anchored = set()
     for run_dir in run_dirs_:
         cfg = read_results(run_dir)["config"]

@@ -176,3 +176,24 @@ def test_the_chosen_controller_is_its_seeds_best_candidate_on_the_validation_sta
             reference = model_lib.init_params(spec, init_keys[s], start.data, start.fitted)
         for got, want in zip(jax.tree.leaves(initial), jax.tree.leaves(reference)):
             np.testing.assert_allclose(np.asarray(got[s]), np.asarray(want), rtol=1e-5, atol=1e-6)
+
+
+def test_the_grid_refuses_to_reuse_a_study_made_with_other_settings_before_training(tmp_path, monkeypatch):
+    run = tmp_path / "paper" / "runs" / "r"
+    run.mkdir(parents=True)
+    (run / "results.json").write_text(json.dumps({"config": {"system": {"name": "pendulum", "u_max": 0.5},
+                                                             "noise": {"name": "clean"}}, "data": {}}))
+    made = grid_command.settings_maker(command.ControlSettings(horizon=7))("track", 0.5)
+    study = pathlib.Path(control_grid.study_dir(str(tmp_path), "paper", str(run), "track"))
+    study.mkdir(parents=True)
+    (study / control_report.RESULTS).write_text(json.dumps(control_grid.setting_record(made)))
+    control_grid.check_existing(str(tmp_path), "paper", "track", [str(run)],
+                                grid_command.settings_maker(command.ControlSettings(horizon=7)))  # the same: reused
+    monkeypatch.setattr(grid_command, "train", lambda *a: pytest.fail("trained before refusing"))
+    for control, needle in [({"horizon": 5}, "mpc.horizon=7, this command asks 5"), ({"horizon": 7, "split": "validation"}, "split=test")]:
+        cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig),
+                              {"out": str(tmp_path), "systems": ["pendulum"], "noises": ["clean"], "regimes": ["paper"],
+                               "tasks": ["track"], "control": control})
+        with pytest.raises(ConfigError, match=needle):
+            grid_command.run(cfg)
+    assert sorted(p.name for p in study.iterdir()) == [control_report.RESULTS]  # nothing written or removed

@@ -50,7 +50,7 @@ class ControlSettings:
     seeds: Optional[int] = None  # the first S model seeds controlled one by one (None: all)
     choose: bool = False  # per seed, the blend of its initial and trained parameters that controls the validation states best
     choose_blend: list[float] = dataclasses.field(default_factory=lambda: list(Choice.blend))  # 0: initial, 1: trained
-    choose_ics: int = Choice.ics  # the validation split's last N initial states choose (docs/control_learning.md §6)
+    choose_ics: int = Choice.ics  # the validation split's last N initial states choose (docs/method.md §16)
 
 
 @dataclasses.dataclass

@@ -181,7 +181,8 @@ def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
     note = divergence_note(prob.model)
     if note:
         logging.getLogger("tcblran_jax").warning("%s: %s", run_dir, note)
-    return {"run": prob.info | {"diverged": note}, **({} if prob.choice is None else {"choice": prob.choice}), "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
+    chosen = {} if prob.choice is None else {"choice": prob.choice}
+    return {"run": prob.info | {"diverged": note}, **chosen, "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
             "snr_db": setting.snr_db, "split": str(setting.split), "anchors": setting.anchors, "num_ics": int(prob.x0.shape[0]), "steps": steps,
             "methods": methods, "wall_s": time.perf_counter() - t0,
             "backend": jax.default_backend()}, trajectories, prob.reference

@@ -101,8 +101,8 @@ def validation_errors(mpc, task, predictor, plant, x0, reference) -> np.ndarray:
 
 
 def choose(choice: Choice, mpc, task, model: LearnedModel, initial, members, validation) -> tuple[LearnedModel, dict]:
-    """`members`' chosen parameters as a model of `len(members)` seeds, and the choice's record.
-    `validation = (plant, x0, reference)`: the choice's states."""
+    """`members`' chosen parameters as a model of `len(members)` seeds, and the choice's record (an
+    undefined error, a blown-up loop, as None). `validation = (plant, x0, reference)`: the choice's states."""
     K = len(choice.blend)
     stacked = blends(initial, model.params, members, choice.blend)
     run = distinct(initial, model.params, members, K)
@@ -119,6 +119,6 @@ def choose(choice: Choice, mpc, task, model: LearnedModel, initial, members, val
     chosen = dataclasses.replace(model, params=jax.tree.map(lambda a: a[rows], stacked),
                                  diverged=(False,) * len(members))
     record = {"blend": list(choice.blend), "ics": int(x0.shape[0]), "members": [int(s) for s in members],
-              "closed_loops": len(run), "validation_relative_to_none": [[float(e) for e in row] for row in errors],
+              "closed_loops": len(run), "validation_relative_to_none": [[float(e) if np.isfinite(e) else None for e in row] for row in errors],
               "chosen_blend": [choice.blend[k] for k in picked]}
     return chosen, record

@@ -74,8 +74,8 @@ def choose(ratios: dict, errors: dict) -> dict:
     """The rule: every candidate's overall score and prediction error, the ranking and the choice."""
     cells = sorted({cell for per in ratios.values() for cell in per})
     scores = {name: _geometric_mean(per.get(cell, math.inf) for cell in cells) for name, per in ratios.items()}
-    trained = lambda name: errors.get(name, errors.get(name.removesuffix(CHOSEN), {}))  # noqa: E731  (its runs)
-    prediction = {name: _geometric_mean(trained(name).values()) for name in ratios}
+    runs = {name: errors.get(name, errors.get(name.removesuffix(CHOSEN), {})) for name in ratios}
+    prediction = {name: _geometric_mean(runs[name].values()) for name in ratios}
     ranked = sorted(scores, key=lambda n: (scores[n], prediction[n]))
     best = ranked[0]
     close = [n for n in ranked if scores[n] <= scores[best] * (1 + MARGIN)]

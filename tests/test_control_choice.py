@@ -3,6 +3,8 @@ candidates against NumPy, its refusals; the study with it on a tiny run is in te
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -54,3 +56,23 @@ def test_the_choice_refuses_states_it_lacks_or_that_the_study_scores():
         check_disjoint(Choice(ics=10), 30, 21, scores_validation=True)
     with pytest.raises(ConfigError, match="control.num_ics <= 25"):
         check_disjoint(Choice(ics=5), 30, None, scores_validation=True)
+
+
+def test_a_blown_up_candidate_is_recorded_as_none_and_never_chosen(monkeypatch):
+    from tcblran_studies import control_choice
+
+    @dataclasses.dataclass(frozen=True)
+    class Model:  # the fields `choose` reads and replaces of a LearnedModel
+        params: dict
+        diverged: tuple = ()
+
+    initial, trained = _trees(np.random.default_rng(2), seeds=2)
+    monkeypatch.setattr(control_choice.control_lib, "learned_predictor", lambda model, basis: model)
+    monkeypatch.setattr(control_choice, "validation_errors", lambda *a: np.array([0.5, np.inf, 0.7, 0.9, 0.2, 0.2]))
+    plant = type("P", (), {"state_basis": None})()
+    chosen, record = control_choice.choose(Choice((0.0, 0.5, 1.0)), None, None, Model(trained), initial, [0, 1],
+                                           (plant, np.zeros((4, 2)), None))
+    assert record["validation_relative_to_none"] == [[0.5, None, 0.7], [0.9, 0.2, 0.2]]
+    assert record["chosen_blend"] == [0.0, 0.5]  # the lowest; of equal errors the earlier weight
+    np.testing.assert_array_equal(chosen.params["A"][0], initial["A"][0])
+    np.testing.assert_allclose(chosen.params["A"][1], 0.5 * initial["A"][1] + 0.5 * trained["A"][1], rtol=1e-6)

@@ -75,8 +75,8 @@ def run(cfg) -> str:
     make_setting = settings_maker(OmegaConf.to_object(cfg.control))
     make_setting(control_grid.TASKS[0], 1.0)  # bad control values are refused before any training
     for regime in cfg.regimes:  # a finished study made with other settings is refused before any training
+        runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises))
         for task in cfg.tasks:
-            runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises))
             control_grid.check_existing(cfg.out, regime, task, runs, make_setting)
     command = invocation("experiments.control_grid")
     t0 = time.perf_counter()

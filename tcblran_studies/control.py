@@ -83,12 +83,9 @@ def problem(run_dir: str, setting: Setting, allowed_targets=()) -> Problem:
     plant, x0, reference = task_states(dataset, system, setting, slice(setting.num_ics))
     info = {"run_dir": os.path.abspath(run_dir), "system": cfg.system.name, "noise": cfg.noise.name,
             "model": cfg.model.name, "experiment": cfg.experiment, "train_u_max": cfg.system.u_max}
-    found = controllers(dataset, system, model, cfg, setting.seeds, setting.anchors)
-    if held is None:
-        return Problem(plant, x0, reference, found, info, model)
-    chosen, record = chosen_model(results, dataset, held, system, model, setting, allowed_targets)
-    found.pop(cfg.model.name)
-    found[f"{cfg.model.name}_chosen"] = control_lib.learned_predictor(chosen, dataset.state_basis)
+    chosen, record = (None, None) if held is None else chosen_model(results, dataset, held, system, model, setting,
+                                                                     allowed_targets)
+    found = controllers(dataset, system, model, cfg, setting.seeds, setting.anchors, chosen)
     return Problem(plant, x0, reference, found, info, model, record)
 
 
@@ -123,17 +120,22 @@ def chosen_model(results: dict, dataset, held, system, model: LearnedModel, sett
     return chosen, record | {"split": str(Split.validation), "wall_s": time.perf_counter() - start}
 
 
-def controllers(dataset, system, model, cfg, seeds: int | None, anchors: bool = True) -> dict:
+def controllers(dataset, system, model, cfg, seeds: int | None, anchors: bool = True,
+                chosen: LearnedModel | None = None) -> dict:
     """The predictors of the study, by name (see the module docstring); without the oracle and the
-    classical peers unless `anchors`."""
+    classical peers unless `anchors`; with `chosen` (`chosen_model`'s seeds), those as
+    `<model>_chosen` in place of the seeds' own."""
     Q = dataset.state_basis
     out = anchor_controllers(dataset, system) if anchors else {}
-    members = np.asarray(seed_members(model, seeds))
-    per_seed = control_lib.learned_predictor(model, Q)
-    out[cfg.model.name] = dataclasses.replace(per_seed, params=jax.tree.map(lambda a: a[members], per_seed.params),
-                                              members=len(members))
+    if chosen is None:
+        members = np.asarray(seed_members(model, seeds))
+        per_seed = control_lib.learned_predictor(model, Q)
+        out[cfg.model.name] = dataclasses.replace(per_seed, params=jax.tree.map(lambda a: a[members], per_seed.params),
+                                                  members=len(members))
     if cfg.model.ensemble != "none":
         out[f"{cfg.model.name}_{cfg.model.ensemble}"] = control_lib.learned_predictor(model, Q, str(cfg.model.ensemble))
+    if chosen is not None:
+        out[f"{cfg.model.name}_chosen"] = control_lib.learned_predictor(chosen, Q)
     return out
 
 
@@ -182,10 +184,16 @@ def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
     if note:
         logging.getLogger("tcblran_jax").warning("%s: %s", run_dir, note)
     chosen = {} if prob.choice is None else {"choice": prob.choice}
-    return {"run": prob.info | {"diverged": note}, **chosen, "task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
-            "snr_db": setting.snr_db, "split": str(setting.split), "anchors": setting.anchors, "num_ics": int(prob.x0.shape[0]), "steps": steps,
-            "methods": methods, "wall_s": time.perf_counter() - t0,
+    return {"run": prob.info | {"diverged": note}, **chosen, **setting_fields(setting), "anchors": setting.anchors,
+            "num_ics": int(prob.x0.shape[0]), "steps": steps, "methods": methods, "wall_s": time.perf_counter() - t0,
             "backend": jax.default_backend()}, trajectories, prob.reference
+
+
+def setting_fields(setting: Setting) -> dict:
+    """What a study records of its setting, beside the choice's record: the task, the controller,
+    the measurement noise and the split."""
+    return {"task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc), "snr_db": setting.snr_db,
+            "split": str(setting.split)}
 
 
 def run_controller(setting: Setting, prob: Problem, predictor, free_error) -> tuple[np.ndarray, dict]:

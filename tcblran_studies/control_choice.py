@@ -84,8 +84,8 @@ def blends(initial, trained, members, blend: tuple[float, ...]):
 def distinct(initial, trained, members, K: int) -> list[int]:
     """The candidates worth a closed loop: all K of a member whose training moved its parameters,
     only the first of one that kept its initial parameters (its blends are all the same)."""
-    moved = [any(not np.array_equal(np.asarray(a0[s]), np.asarray(a1[s]))
-                 for a0, a1 in zip(jax.tree.leaves(initial), jax.tree.leaves(trained))) for s in members]
+    pairs = [(np.asarray(a0), np.asarray(a1)) for a0, a1 in zip(jax.tree.leaves(initial), jax.tree.leaves(trained))]
+    moved = [any(not np.array_equal(a0[s], a1[s]) for a0, a1 in pairs) for s in members]
     return [i * K + k for i, m in enumerate(moved) for k in (range(K) if m else range(1))]
 
 

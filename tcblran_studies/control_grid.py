@@ -44,11 +44,15 @@ def study_dir(out: str, regime: str, run_dir: str, task: str, chosen: bool = Fal
     return os.path.join(out, regime, "control", f"{os.path.basename(run_dir)}_{task}{'_chosen' if chosen else ''}")
 
 
+def setting_dir(out: str, regime: str, run_dir: str, setting: study_lib.Setting) -> str:
+    """The folder of `run_dir`'s study on `setting`."""
+    return study_dir(out, regime, run_dir, str(setting.task), chosen=setting.choice is not None)
+
+
 def setting_record(setting: study_lib.Setting) -> dict:
     """What a study's `control.json` says of its setting, in its JSON form: what a reused study must match."""
     choice = None if setting.choice is None else {"blend": list(setting.choice.blend), "ics": setting.choice.ics}
-    return json.loads(json.dumps({"task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc),
-                                  "snr_db": setting.snr_db, "split": str(setting.split), "choice": choice}))
+    return json.loads(json.dumps(study_lib.setting_fields(setting) | {"choice": choice}))
 
 
 def recorded_setting(study: dict) -> dict:
@@ -64,8 +68,7 @@ def check_existing(out: str, regime: str, task: str, run_dirs_: list[str], make_
     control settings than these (the grid resumes by folder name; it would mix settings silently)."""
     for run_dir in run_dirs_:
         setting = make_setting(task, float(read_results(run_dir)["config"]["system"]["u_max"]))
-        path = os.path.join(study_dir(out, regime, run_dir, task, chosen=setting.choice is not None),
-                            control_report.RESULTS)
+        path = os.path.join(setting_dir(out, regime, run_dir, setting), control_report.RESULTS)
         if not os.path.isfile(path):
             continue
         with open(path) as f:
@@ -101,7 +104,7 @@ def run_studies(out: str, regime: str, task: str, run_dirs_: list[str], make_set
         first = data not in anchored
         anchored.add(data)
         setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=first)
-        target = study_dir(out, regime, run_dir, task, chosen=setting.choice is not None)
+        target = setting_dir(out, regime, run_dir, setting)
         if os.path.isfile(os.path.join(target, control_report.RESULTS)):
             continue
         results, trajectories, reference = study_lib.study(run_dir, setting)

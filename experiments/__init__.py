@@ -6,9 +6,12 @@
   `~/.cache/...`) unless `JAX_COMPILATION_CACHE_DIR` is set (set it empty to switch it off), so a
   resumed run, a rerun or another grid cell of the same shape skips the XLA compile; every
   executable is cached, however quick its compile (`JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`,
-  JAX's default 1 s, left out the simulator and the many small programs of a run's start).
+  JAX's default 1 s, left out the simulator and the many small programs of a run's start);
+- makes Python's full garbage collections rarer and skips the last one at exit (`_quick_collector`).
 """
 
+import atexit as _atexit
+import gc as _gc
 import os as _os
 import time as _time
 
@@ -16,6 +19,22 @@ STARTED = _time.perf_counter()  # the process's start of work: timing.json's sta
 STARTED_AT = _time.time()  # the same moment on the wall clock: what this process made is newer
 
 from tcblran_studies.machine import usable_cores  # noqa: E402
+
+
+def _quick_collector() -> None:
+    """Full (generation 2) collections after 100 generation-1 ones instead of Python's 10, and none
+    at exit. Tracing and compiling make millions of short-lived objects: a cold default run spent
+    0.66 s in the collector, 0.47 s of it in full passes over every live object, against 0.18 s with
+    this threshold; and the interpreter's last full pass at exit took 0.4 s more. The exit's
+    `gc.freeze` is registered as this package is imported, so it runs after every exit handler
+    registered later (a logger's flush), and leaves the objects alive at exit to the process's end
+    (Python does not promise their `__del__` at exit either). Young collections are unchanged."""
+    threshold0, threshold1, _ = _gc.get_threshold()
+    _gc.set_threshold(threshold0, threshold1, 100)
+    _atexit.register(_gc.freeze)
+
+
+_quick_collector()
 
 
 

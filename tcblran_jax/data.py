@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +24,11 @@ def lift_matrix(key: jax.Array, lift_dim: int, state_dim: int) -> np.ndarray:
     """`Q (lift_dim, state_dim)` with orthonormal columns: reduced QR of a standard normal matrix."""
     with jax.enable_x64(True):
         g = np.asarray(jax.random.normal(key, (lift_dim, state_dim), dtype=jnp.float64))
+    return orthonormal_columns(g)
+
+
+def orthonormal_columns(g: np.ndarray) -> np.ndarray:
+    """The Q of `g`'s reduced QR factorisation."""
     q, _ = np.linalg.qr(g, mode="reduced")
     return q
 
@@ -147,34 +153,43 @@ def simulated_dataset(
     `train_trajectories > 1` adds trajectories of `n_train` samples (see `extra_trajectories`); the
     first trajectory and the evaluation sets are unchanged. `stop_trajectories` more, drawn alike
     with their own key, are held out for early stopping (`stop_train`). `split` and `eval_ics`
-    choose the evaluation initial conditions (see `evaluation_set`). `signal` is the training
-    inputs' waveform (`systems.random_control`); another than the paper's uniform one trains on its
-    own trajectory from `x0`, so that the dataset trajectory, and the test set from its tail, are
-    the same whatever the training excitation.
+    choose the evaluation initial conditions (see `initial_rows`); each gets its own inputs.
+    `signal` is the training inputs' waveform (`systems.random_control`); another than the paper's
+    uniform one trains on its own trajectory from `x0`, so that the dataset trajectory, and the
+    test set from its tail, are the same whatever the training excitation. The random draws come
+    from `dataset_draws`.
     """
     if not 2 <= n_train <= num_samples:
         raise DataError(f"n_train={n_train} must lie in [2, num_samples={num_samples}]")
-    k_lift, k_u, k_noise, k_eval, k_val = jax.random.split(key, 5)
-    inputs = functools.partial(systems_lib.random_control, input_dim=system.input_dim, u_max=u_max, hold=hold)
-    q = lift_matrix(k_lift, lift_dim, system.state_dim)
-    u = np.asarray(inputs(k_u, num_samples - 1), np.float64)
+    if split not in ("test", "validation"):
+        raise DataError(f"split must be 'test' or 'validation', got {split!r}")
+    ics = initial_rows(eval_ics, num_samples, num_eval=num_eval, n_train=n_train)
+    plan = DrawPlan(lift_dim, system.state_dim, system.input_dim, num_samples, n_train, u_max, hold, signal,
+                    snr_db is not None or signal != "uniform", split, ics.stop - ics.start, eval_steps)
+    with jax.enable_x64(True):  # the lift's and the noise's draws are float64 (the inputs float32 regardless)
+        draws = dataset_draws(key, plan=plan)
+    q = orthonormal_columns(np.asarray(draws.lift))
+    inputs = functools.partial(systems_lib.random_control, input_dim=system.input_dim, u_max=u_max, hold=hold,
+                               signal=signal)  # the training inputs' waveform
+    u = np.asarray(draws.u, np.float64)
     x = systems_lib.simulate(system, np.asarray(x0, np.float64), u, dt)
     y_clean = x @ q.T
     variance = 0.0 if snr_db is None else noise_variance(y_clean, snr_db)
     if signal == "uniform":
-        y_train, u_train = add_noise(k_noise, y_clean, snr_db)[:n_train], u[: n_train - 1]
+        y_train = y_clean if snr_db is None else y_clean + np.sqrt(variance) * np.asarray(draws.noise)
+        y_train, u_train = np.array(y_train[:n_train], np.float64), u[: n_train - 1]
     else:
-        u_train = np.asarray(inputs(jax.random.fold_in(k_u, 1), n_train - 1, signal=signal), np.float64)
+        u_train = np.asarray(inputs(draws.train_key, n_train - 1), np.float64)
         y_train = systems_lib.simulate(system, np.asarray(x0, np.float64), u_train, dt) @ q.T
-        y_train = y_train + gaussian_noise(k_noise, y_train.shape, variance)
-    train_inputs = functools.partial(inputs, signal=signal)
-    extra = extra_trajectories(system, jax.random.fold_in(key, 7), x[:n_train], q, count=train_trajectories - 1,
-                               dt=dt, inputs=train_inputs, variance=variance)
-    stop = extra_trajectories(system, jax.random.fold_in(key, 13), x[:n_train], q, count=stop_trajectories,
-                              dt=dt, inputs=train_inputs, variance=variance)
-    source, k_eval = split_source(system, split, x, k_eval, k_val, dt=dt, inputs=inputs)
-    eval_x, eval_u = evaluation_set(system, source, k_eval, num_eval=num_eval, n_train=n_train, eval_ics=eval_ics,
-                                    eval_steps=eval_steps, dt=dt, inputs=inputs)
+        y_train = y_train + np.sqrt(variance) * np.asarray(draws.noise)
+    more = functools.partial(extra_trajectories, system, x_first=x[:n_train], q=q, dt=dt, variance=variance,
+                             inputs=inputs)
+    # none wanted, no key derived (each eager key op is a small program compiled at a cold start)
+    extra = more(jax.random.fold_in(key, 7), count=train_trajectories - 1) if train_trajectories > 1 else ()
+    stop = more(jax.random.fold_in(key, 13), count=stop_trajectories) if stop_trajectories else ()
+    source = x if split == "test" else systems_lib.simulate(system, x[0], np.asarray(draws.u_val), dt)
+    eval_u = np.asarray(draws.eval_u)
+    eval_x = systems_lib.simulate(system, source[ics], eval_u, dt)
     info = {"system": system.name, "noise_variance": variance, "snr_db": snr_db, "split": split,
             "train_trajectories": train_trajectories} | ({"stop_trajectories": stop_trajectories} if stop else {}) \
         | ({"signal": signal} if signal != "uniform" else {})
@@ -183,31 +198,66 @@ def simulated_dataset(
                    eval_u=eval_u, info=info, extra_train=extra, stop_train=stop)
 
 
-def split_source(system, split: str, x, k_test, k_val, *, dt, inputs):
-    """The trajectory a split's initial conditions come from, and the key of their inputs: the
-    training trajectory `x` for `test`; for `validation`, a second one from `x[0]` under its own inputs."""
-    if split == "test":
-        return x, k_test
-    if split == "validation":
-        return systems_lib.simulate(system, x[0], np.asarray(inputs(k_val, x.shape[0] - 1)), dt), jax.random.fold_in(k_val, 1)
-    raise DataError(f"split must be 'test' or 'validation', got {split!r}")
-
-
-def evaluation_set(system, source_x, key, *, num_eval, n_train, eval_ics, eval_steps, dt, inputs):
-    """Clean evaluation trajectories `(x (N, K+1, d), u (N, K, m))` from initial states of `source_x`.
-
-    The paper's initial conditions are the last `num_eval` states of the dataset (`dataset_tail`),
-    or of the fit window (`window_tail`); `source_x` is the training trajectory for the test split
-    and a second trajectory with its own inputs for the validation split. Each gets its own inputs.
-    """
+def initial_rows(eval_ics: str, length: int, *, num_eval: int, n_train: int) -> slice:
+    """The rows of a trajectory of `length` states the evaluation starts from: the paper's last
+    `num_eval` states of the dataset (`dataset_tail`), or of the fit window (`window_tail`). The
+    trajectory is the dataset's own for the test split, a second one under its own inputs for the
+    validation split."""
     if eval_ics == "dataset_tail":
-        ics = source_x[-num_eval:]
-    elif eval_ics == "window_tail":
-        ics = source_x[max(n_train - num_eval, 0) : n_train]
-    else:
-        raise DataError(f"eval_ics must be 'dataset_tail' or 'window_tail', got {eval_ics!r}")
-    eval_u = np.stack([np.asarray(inputs(k, eval_steps - 1)) for k in jax.random.split(key, ics.shape[0])])
-    return systems_lib.simulate(system, ics, eval_u, dt), eval_u
+        return slice(length - min(num_eval, length), length)
+    if eval_ics == "window_tail":
+        return slice(max(n_train - num_eval, 0), n_train)
+    raise DataError(f"eval_ics must be 'dataset_tail' or 'window_tail', got {eval_ics!r}")
+
+
+class DrawPlan(NamedTuple):
+    """The shapes and settings of a simulated dataset's random draws (static: one program per plan)."""
+
+    lift_dim: int
+    state_dim: int
+    input_dim: int
+    num_samples: int
+    n_train: int
+    u_max: float
+    hold: int
+    signal: str
+    noise: bool  # a noise draw for the training trajectory
+    split: str
+    num_ics: int
+    eval_steps: int
+
+
+class Draws(NamedTuple):
+    """A simulated dataset's random draws, all but its extra trajectories'."""
+
+    lift: jax.Array  # N(0, 1) (lift_dim, state_dim), float64: `orthonormal_columns`' input
+    u: jax.Array  # the dataset trajectory's inputs (num_samples - 1, m)
+    noise: jax.Array | None  # N(0, 1) float64 of the training trajectory's noise (None: clean and uniform)
+    train_key: jax.Array | None  # the key of another signal's own training inputs (drawn outside the program)
+    u_val: jax.Array | None  # the validation split's trajectory's inputs (num_samples - 1, m)
+    eval_u: jax.Array  # the evaluation trajectories' inputs (num_ics, eval_steps - 1, m)
+
+
+@functools.partial(jax.jit, static_argnames=("plan",))
+def dataset_draws(key: jax.Array, *, plan: DrawPlan) -> Draws:
+    """Every draw of `simulated_dataset` from its key, as one compiled program: the same bits as
+    drawn one by one (threefry is integer arithmetic, the transforms elementwise), where eager draws
+    compiled a small program per function and shape, 1-2 s of a cold run's start."""
+    k_lift, k_u, k_noise, k_eval, k_val = jax.random.split(key, 5)
+    inputs = functools.partial(systems_lib.random_control, input_dim=plan.input_dim, u_max=plan.u_max, hold=plan.hold)
+    uniform = plan.signal == "uniform"
+    noise_rows = plan.num_samples if uniform else plan.n_train  # the uniform signal's noise is cut to its window
+    if plan.split == "validation":
+        k_eval = jax.random.fold_in(k_val, 1)
+    return Draws(
+        lift=jax.random.normal(k_lift, (plan.lift_dim, plan.state_dim), jnp.float64),
+        u=inputs(k_u, plan.num_samples - 1),
+        noise=jax.random.normal(k_noise, (noise_rows, plan.lift_dim), jnp.float64) if plan.noise else None,
+        # a multisine's sines and sums, fused into this program, would differ from op by op in the last bits
+        train_key=None if uniform else jax.random.fold_in(k_u, 1),
+        u_val=inputs(k_val, plan.num_samples - 1) if plan.split == "validation" else None,
+        eval_u=jax.vmap(lambda k: inputs(k, plan.eval_steps - 1))(jax.random.split(k_eval, plan.num_ics)),
+    )
 
 
 def extra_trajectories(system, key, x_first, q, *, count, dt, inputs, variance) -> tuple:

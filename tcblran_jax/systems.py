@@ -162,7 +162,7 @@ def random_control(key: Array, num_steps: int, input_dim: int, *, u_max: float, 
                                    jnp.float32(1.0), jnp.float32(-1.0))
     else:
         levels = u_max * _multisine(key, num_levels, input_dim)
-    return jnp.repeat(levels, hold, axis=0)[:num_steps]
+    return levels if hold == 1 else jnp.repeat(levels, hold, axis=0)[:num_steps]
 
 
 def _multisine(key: Array, num_levels: int, input_dim: int) -> Array:

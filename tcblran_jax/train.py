@@ -144,8 +144,10 @@ def with_hyperparameters(cfg: StepConfig, hyper: dict) -> StepConfig:
     return dataclasses.replace(cfg, weights=weights, **{k: hyper[k] for k in TRACED})
 
 
+@functools.partial(jax.jit, static_argnames=("root_seed", "num_seeds"))
 def seed_keys(root_seed: int, num_seeds: int) -> tuple[jax.Array, jax.Array]:
-    """Per-seed init and shuffle keys; seed s gets the same keys whatever the seed count."""
+    """Per-seed init and shuffle keys; seed s gets the same keys whatever the seed count. One compiled
+    program (integer arithmetic: the same bits as op by op), not the five small ones op by op compiles."""
     root = jax.random.key(root_seed)
     idx = jnp.arange(num_seeds)
     init = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(root, 0), s))(idx)
@@ -328,7 +330,7 @@ def init_seeds(init_keys, shuffle_keys, *, cfg: StepConfig, start: Start = Start
     initialisation reads.
     """
     key = compile_key(cfg)
-    states = [_init_seed(init_keys[s], shuffle_keys[s], start.data, start.fitted, cfg=key)
+    states = [_init_seed(init_keys, shuffle_keys, s, start.data, start.fitted, cfg=key)
               for s in range(init_keys.shape[0])]
     return jax.tree.map(lambda *leaves: np.stack(leaves), *states)
 
@@ -354,7 +356,15 @@ def init_one_seed(init_key, shuffle_key, data, fitted, *, cfg: StepConfig) -> Tr
 # many small loops) with the same bits (tests/test_train.py); the step's program is not: there level 1
 # compiles no faster and its floats differ.
 INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
-_init_seed = jax.jit(init_one_seed, static_argnames=("cfg",), compiler_options=INIT_COMPILER_OPTIONS)
+
+
+def _init_seed_of(init_keys, shuffle_keys, seed, data, fitted, *, cfg: StepConfig) -> TrainState:
+    """Seed `seed`'s initial state from every seed's keys: the keys are picked inside the program, not
+    by two more small programs compiled for eager indexing."""
+    return init_one_seed(init_keys[seed], shuffle_keys[seed], data, fitted, cfg=cfg)
+
+
+_init_seed = jax.jit(_init_seed_of, static_argnames=("cfg",), compiler_options=INIT_COMPILER_OPTIONS)
 
 
 @functools.partial(jax.jit, static_argnames=("spec",))

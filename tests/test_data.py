@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import gc
 import re
 
@@ -12,7 +13,8 @@ import pytest
 from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import windows as windows_lib
 from tcblran_jax import data as data_lib
-from tcblran_jax.data import DataError, Scaler, add_noise, lift_matrix, noise_variance, simulated_dataset
+from tcblran_jax.data import (DataError, Scaler, add_noise, gaussian_noise, lift_matrix, noise_variance,
+                              simulated_dataset)
 from tcblran_jax.files import load_trajectory_file, validate_trajectory
 from tcblran_jax.windows import block_starts, num_blocks, training_windows
 from tcblran_jax.systems import make_system, random_control, simulate
@@ -253,6 +255,33 @@ def test_simulated_dataset_noise_only_on_training_data():
     np.testing.assert_allclose(noisy.info["noise_variance"], np.mean(y_full**2) / 100.0, rtol=1e-9)
     # scaler statistics come from the noisy training window
     assert noisy.scaler.low == noisy.y_train.min()
+
+
+@pytest.mark.parametrize("split,signal", [("test", "uniform"), ("validation", "prbs")])
+def test_the_datasets_draws_in_one_program_are_the_op_by_op_draws(split, signal):
+    """`data.dataset_draws` draws everything in one compiled program: its bits are each draw made
+    eagerly from the same keys (the lift, the training noise, the training and evaluation inputs)."""
+    kw = dict(DATASET_KW, num_samples=120, n_train=20, num_eval=5, eval_steps=12)
+    ds = simulated_dataset(make_system("pendulum"), key=jax.random.key(4), snr_db=20.0, split=split, signal=signal,
+                           **kw)
+    k_lift, k_u, k_noise, k_eval, k_val = jax.random.split(jax.random.key(4), 5)
+    q = lift_matrix(k_lift, 64, 2)
+    np.testing.assert_array_equal(ds.state_basis, q)
+    control = functools.partial(random_control, input_dim=1, u_max=0.15)
+    u_train = control(jax.random.fold_in(k_u, 1), 19, signal=signal) if signal != "uniform" else control(k_u, 119)[:19]
+    np.testing.assert_array_equal(ds.u_train, np.asarray(u_train, np.float64))
+    x0 = np.asarray([0.8, 0.0])
+    u_full = np.asarray(control(k_u, 119), np.float64)
+    y_clean = simulate(make_system("pendulum"), x0, u_full, 0.1) @ q.T
+    variance = noise_variance(y_clean, 20.0)
+    if signal == "uniform":
+        np.testing.assert_array_equal(ds.y_train, add_noise(k_noise, y_clean, 20.0)[:20])
+    else:
+        y_own = simulate(make_system("pendulum"), x0, np.asarray(u_train, np.float64), 0.1) @ q.T
+        np.testing.assert_array_equal(ds.y_train, y_own + gaussian_noise(k_noise, (20, 64), variance))
+    k_ics = k_eval if split == "test" else jax.random.fold_in(k_val, 1)
+    eval_u = np.stack([np.asarray(control(k, 11)) for k in jax.random.split(k_ics, 5)])
+    np.testing.assert_array_equal(ds.eval_u, eval_u)
 
 
 def test_simulated_dataset_rejects_bad_n_train():

@@ -146,3 +146,17 @@ def test_the_commands_start_without_the_libraries_only_their_work_needs():
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[] []"
+
+
+def test_the_commands_collect_garbage_rarely_and_skip_the_last_full_pass_at_exit():
+    """`import experiments` makes full collections rarer (gen-2 threshold 100) and freezes the heap
+    as the last exit handler: a handler registered after the import still runs before the freeze
+    (sees nothing frozen), one registered before it runs after (sees the frozen heap)."""
+    import subprocess
+
+    code = ("import atexit, gc; atexit.register(lambda: print('after', gc.get_freeze_count() > 0)); "
+            "import experiments; atexit.register(lambda: print('before', gc.get_freeze_count() == 0)); "
+            "print(gc.get_threshold()[2])")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["100", "before", "True", "after", "True"]

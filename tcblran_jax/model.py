@@ -123,6 +123,11 @@ def fit_pieces(spec: ModelSpec, data: pieces.FitData) -> tuple[ModelSpec, dict]:
     return spec, fitted
 
 
+def fits_data(spec: ModelSpec) -> bool:
+    """Whether `fit_pieces` reads the data: a lift with a `fit` of its own (the spec may come from it)."""
+    return type(spec.lift).fit is not pieces.Lift.fit
+
+
 def check_pieces(spec: ModelSpec) -> None:
     """Refuse (a one-line `ValueError`) pieces that do not go together (e.g. a classical start
     without a classical dictionary)."""

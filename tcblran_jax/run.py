@@ -6,6 +6,7 @@ times go to `timing.json`.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import logging
 import os
@@ -75,6 +76,33 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
         raise
     except ValueError as err:  # the simulation failed (systems.simulate): the config's system and x0
         raise config_lib.ConfigError(f"{err} (system={s.name}, system.x0={list(s.x0)})") from None
+
+
+def data_shapes(cfg: config_lib.Config) -> data_lib.Dataset | None:
+    """Zeros shaped like a simulated run's training data (its trajectories and early stopping's
+    held-out ones): what its step compiles for. None for a data file, or a system `build_dataset` refuses."""
+    s, d = cfg.system, cfg.data
+    if s.name == "from_file":
+        return None
+    try:
+        system = systems_lib.make_system(s.name, s.params, s._target_)
+    except ValueError:
+        return None
+    y, u = np.zeros((s.n_train, s.lift_dim)), np.zeros((s.n_train - 1, system.input_dim))
+    return data_lib.Dataset(y_train=y, u_train=u, scaler=data_lib.Scaler(np.float64(-1.0), np.float64(2.0)),
+                            state_basis=np.zeros((s.lift_dim, system.state_dim)), dt=s.dt, eval_y=None, eval_u=None,
+                            info={}, extra_train=((y, u),) * (d.train_trajectories - 1),
+                            stop_train=((y, u),) * int(cfg.train.early_stopping))
+
+
+def compile_before_data(cfg: config_lib.Config, pool) -> trainer_lib.Ahead | None:
+    """Start compiling a simulated run's first chunk from its config alone (`trainer.compile_before_data`),
+    where its pieces fit nothing on the data (their spec does not depend on it); None otherwise."""
+    shapes = data_shapes(cfg)
+    if shapes is None or model_lib.fits_data(model_spec(cfg, shapes)):
+        return None
+    spec, start = fitted_model(cfg, shapes)
+    return trainer_lib.compile_before_data(cfg, shapes, step_config(cfg, shapes, spec), start, pool)
 
 
 def file_evaluation(cfg: config_lib.Config) -> tuple[config_lib.Config, list[str]]:
@@ -229,26 +257,27 @@ def train_and_evaluate(cfg: config_lib.Config, out_dir: str, figures=None, start
     digest = identity.data_digest(cfg)
     claim = folder_claim(cfg, out_dir, digest, own)
     claim.check()  # and again under the lock: a folder refused outright does not even get a lock file
-    with folder_lib.owned(out_dir):
-        return _train_and_evaluate(cfg, out_dir, digest, claim, figures, started, on_claim, notes)
+    with folder_lib.owned(out_dir), concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="before-data") as pool:
+        return _train_and_evaluate(cfg, out_dir, digest, claim, figures, started, on_claim, notes, pool)
 
 
 def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None, claim: claim_lib.Claim, figures,
-                        started: float | None, on_claim, notes: list[str]) -> dict:
+                        started: float | None, on_claim, notes: list[str], pool) -> dict:
     clock = trainer_lib.PhaseClock()
     if started is not None:
         clock.seconds["startup"] = time.perf_counter() - started
     fp = identity.fingerprint(cfg, digest)
     is_this_run = identity.accepts(cfg, digest)
     takeover = claim.check()
+    if not cfg.run.overwrite:  # overwrite removes the checkpoints below
+        trainer_lib.check_resumable(cfg, out_dir, is_this_run)
+    before = compile_before_data(cfg, pool)
     with clock.phase("data"):
         dataset = build_dataset(cfg)
     if dataset.eval_y is not None:  # an undefined metric is refused before any training
         eval_lib.check_targets(dataset.eval_y, dataset.state_basis)
     spec, start = fitted_model(cfg, dataset)
     step_cfg = step_config(cfg, dataset, spec)
-    if not cfg.run.overwrite:  # overwrite removes the checkpoints below
-        trainer_lib.check_resumable(cfg, out_dir, is_this_run)
     takeover.apply()  # every refusal is behind: the folder is this run's
     if on_claim is not None:
         on_claim(out_dir)
@@ -257,7 +286,8 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
     ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), config_text(cfg, dataset))
     ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, trainer_lib.CHECKPOINTS))
     try:  # the last checkpoint is written while the run is evaluated, and on disk before its results
-        state, train_info = trainer_lib.train(cfg, dataset, out_dir, ckpts, step_cfg, fp, clock, is_this_run, start)
+        state, train_info = trainer_lib.train(cfg, dataset, out_dir, ckpts, step_cfg, fp, clock, is_this_run, start,
+                                              before)
         results = scored(cfg, dataset, step_cfg.spec, state, fp, digest, clock)
     finally:
         with clock.phase("checkpoint"):

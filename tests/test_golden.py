@@ -9,12 +9,14 @@ vmapped seeds, since a seed's float32 sums also depend on how its seeds are batc
 docs/method.md §13).
 """
 
+import dataclasses
 import json
 
 import pytest
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import run as run_lib
+from tcblran_jax import trainer as trainer_lib
 
 GOLDEN_OVERRIDES = {"train": {"seeds": 2, "epochs": 60}, "model": {"hidden": 16}, "peers": ["dmdc"],
                     "run": {"log_every": 30, "checkpoint_every": 30, "checkpoint_min_s": 0, "devices": 1, "batching": "vmap"}}
@@ -50,3 +52,22 @@ def test_golden_pendulum_run(tmp_path):
         assert summary[key] == pytest.approx(value, rel=1e-4), key
     for key, value in DMDC_ERROR.items():  # float64 numpy: exact up to BLAS summation order
         assert results["peers"]["dmdc"]["summary"][key] == pytest.approx(value, rel=1e-9), key
+
+
+def test_the_chunk_compiled_before_the_data_serves_the_run_and_changes_no_number(tmp_path, monkeypatch):
+    """A simulated run compiles its first chunk from its config while its data are made
+    (`run.compile_before_data`); the trainer takes that program only where its own first chunk has
+    the same signature. A run that took it and one whose program's signature was made not to match
+    (so it compiled its own after the data) give the same metrics and scores."""
+    overrides = GOLDEN_OVERRIDES | {"train": {"seeds": 2, "epochs": 10},
+                                    "run": GOLDEN_OVERRIDES["run"] | {"log_every": 5, "checkpoint_every": 5}}
+    adopted, adopt, before_data = [], trainer_lib._adopt, run_lib.compile_before_data
+    monkeypatch.setattr(trainer_lib, "_adopt", lambda chunks, ahead, n: (adopted.append(n), adopt(chunks, ahead, n)))
+    took = run_lib.train_and_evaluate(config_lib.to_config(overrides), str(tmp_path / "took"))
+    assert adopted == [5]
+    monkeypatch.setattr(run_lib, "compile_before_data",
+                        lambda cfg, pool: dataclasses.replace(before_data(cfg, pool), signature=("another",)))
+    own = run_lib.train_and_evaluate(config_lib.to_config(overrides), str(tmp_path / "own"))
+    assert adopted == [5], "a program compiled for another signature served the run"
+    assert took["evaluation"]["summary"] == own["evaluation"]["summary"]
+    assert (tmp_path / "took" / "metrics.jsonl").read_text() == (tmp_path / "own" / "metrics.jsonl").read_text()

@@ -37,7 +37,6 @@ def _quick_collector() -> None:
 _quick_collector()
 
 
-
 def _conf_dir() -> str:
     """The one config tree: an installed wheel carries the top-level `conf/` as `experiments/conf`
     (pyproject's package-dir); a clone reads `conf/` beside `experiments/`."""

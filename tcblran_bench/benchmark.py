@@ -5,7 +5,7 @@ beside it: `chunk` (step times), `real_loop` (the real run and the default run's
 `grid`, `memory`, `scale` (memory and step time against the data's size), `pytorch`, `loop_profile` (a `jax.profiler` trace of the real loop) and `targets` (issue
 15's). Every number comes from the real code paths: settings composed from `conf/` by Hydra, data from `run_lib.build_dataset`,
 the compiled `train.run_chunk` placed and configured as `trainer.train` does (`trainer.plan`,
-`trainer.device_windows`), and `run_lib.train_and_evaluate` itself, with the trainer's own phase
+`chunks.device_windows`), and `run_lib.train_and_evaluate` itself, with the trainer's own phase
 timings (`timing.json`), for the numbers "inside the real training loop".
 """
 

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from tcblran_bench.instruments import cpu_meter, timed
 from tcblran_bench.settings import Plan, Setting, with_train
+from tcblran_jax import chunks as chunks_lib
 from tcblran_jax import devices as devices_lib
 from tcblran_jax import losses as losses_lib
 from tcblran_jax import model as model_lib
@@ -57,7 +58,7 @@ def place(setting: Setting, host_state: train_lib.TrainState, batching: str | No
     `trainer.plan` for this seed count); `batching` overrides the plan's."""
     plan = trainer_lib.plan(with_train(setting.cfg, seeds=seed_count(host_state)), setting.step_cfg, fingerprint="")
     state = devices_lib.shard_seeds(jax.tree.map(jnp.asarray, host_state), plan.mesh)
-    return Placed(state, trainer_lib.device_windows(setting.dataset, plan), plan.mesh, batching or plan.batching)
+    return Placed(state, chunks_lib.device_windows(setting.dataset, plan), plan.mesh, batching or plan.batching)
 
 
 def compile_chunk(step_cfg: train_lib.StepConfig, placed: Placed, num_epochs: int):

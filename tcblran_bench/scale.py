@@ -3,8 +3,8 @@
 Each row is a fresh process (its peak RSS is its own) that builds episodes of 500 samples of the
 pendulum setting's 64 channels and one input in memory, as `system=from_file` holds a file's
 (float64, one array per episode; random walks, since only their size matters here), places them
-as `trainer.train` does (`trainer.training_data`: resident, or streamed in parts over
-`train.data_budget_mb`), and times the real chunk runner (`trainer.chunk_runner`) over the epoch's
+as `trainer.train` does (`chunks.training_data`: resident, or streamed in parts over
+`train.data_budget_mb`), and times the real chunk runner (`chunks.chunk_runner`) over the epoch's
 first `steps` batches; a streamed row over its first three parts. The step's cost does not depend
 on which batch it trains, so this is the full data's ms/step without a full epoch of 10^7 samples.
 """
@@ -20,6 +20,7 @@ import numpy as np
 
 from tcblran_bench.instruments import in_fresh_process, status_mb
 from tcblran_bench.settings import REPO, SETTINGS, compose, with_train
+from tcblran_jax import chunks as chunks_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax import devices as devices_lib
 from tcblran_jax import run as run_lib
@@ -50,12 +51,12 @@ def scale_probe(samples: int, seeds: int, steps: int, budget_mb: float | None = 
     step_cfg = run_lib.step_config(cfg, dataset)
     step_cfg = dataclasses.replace(step_cfg, num_blocks=min(step_cfg.num_blocks, steps))
     plan = trainer_lib.plan(cfg, step_cfg, fingerprint="")
-    data = trainer_lib.training_data(cfg, dataset, plan)
+    data = chunks_lib.training_data(cfg, dataset, plan)
     parts = len(data.series) if isinstance(data, streaming.Parts) else 0
     if parts:
         data = streaming.Parts(data.series[:STREAMED_PARTS], data.blocks[:STREAMED_PARTS])
     state = devices_lib.shard_seeds(trainer_lib.fresh_state(cfg, step_cfg), plan.mesh)
-    runner = trainer_lib.chunk_runner(cfg, plan, data)
+    runner = chunks_lib.chunk_runner(cfg, plan, data)
     t0 = time.perf_counter()
     runner.compile(state, jnp.int32(0), 1)
     compile_s = time.perf_counter() - t0

@@ -164,8 +164,9 @@ def simulated_dataset(
     if split not in ("test", "validation"):
         raise DataError(f"split must be 'test' or 'validation', got {split!r}")
     ics = initial_rows(eval_ics, num_samples, num_eval=num_eval, n_train=n_train)
-    plan = DrawPlan(lift_dim, system.state_dim, system.input_dim, num_samples, n_train, u_max, hold, signal,
-                    snr_db is not None or signal != "uniform", split, ics.stop - ics.start, eval_steps)
+    uniform = signal == "uniform"
+    plan = DrawPlan(lift_dim, system.state_dim, system.input_dim, num_samples, n_train, u_max, hold, uniform,
+                    snr_db is not None or not uniform, split, ics.stop - ics.start, eval_steps)
     with jax.enable_x64(True):  # the lift's and the noise's draws are float64 (the inputs float32 regardless)
         draws = dataset_draws(key, plan=plan)
     q = orthonormal_columns(np.asarray(draws.lift))
@@ -175,7 +176,7 @@ def simulated_dataset(
     x = systems_lib.simulate(system, np.asarray(x0, np.float64), u, dt)
     y_clean = x @ q.T
     variance = 0.0 if snr_db is None else noise_variance(y_clean, snr_db)
-    if signal == "uniform":
+    if uniform:
         y_train = y_clean if snr_db is None else y_clean + np.sqrt(variance) * np.asarray(draws.noise)
         y_train, u_train = np.array(y_train[:n_train], np.float64), u[: n_train - 1]
     else:
@@ -220,7 +221,7 @@ class DrawPlan(NamedTuple):
     n_train: int
     u_max: float
     hold: int
-    signal: str
+    uniform: bool  # the training inputs are the dataset trajectory's (the paper's uniform signal)
     noise: bool  # a noise draw for the training trajectory
     split: str
     num_ics: int
@@ -245,8 +246,7 @@ def dataset_draws(key: jax.Array, *, plan: DrawPlan) -> Draws:
     compiled a small program per function and shape, 1-2 s of a cold run's start."""
     k_lift, k_u, k_noise, k_eval, k_val = jax.random.split(key, 5)
     inputs = functools.partial(systems_lib.random_control, input_dim=plan.input_dim, u_max=plan.u_max, hold=plan.hold)
-    uniform = plan.signal == "uniform"
-    noise_rows = plan.num_samples if uniform else plan.n_train  # the uniform signal's noise is cut to its window
+    noise_rows = plan.num_samples if plan.uniform else plan.n_train  # the uniform signal's noise is cut to its window
     if plan.split == "validation":
         k_eval = jax.random.fold_in(k_val, 1)
     return Draws(
@@ -254,7 +254,7 @@ def dataset_draws(key: jax.Array, *, plan: DrawPlan) -> Draws:
         u=inputs(k_u, plan.num_samples - 1),
         noise=jax.random.normal(k_noise, (noise_rows, plan.lift_dim), jnp.float64) if plan.noise else None,
         # a multisine's sines and sums, fused into this program, would differ from op by op in the last bits
-        train_key=None if uniform else jax.random.fold_in(k_u, 1),
+        train_key=None if plan.uniform else jax.random.fold_in(k_u, 1),
         u_val=inputs(k_val, plan.num_samples - 1) if plan.split == "validation" else None,
         eval_u=jax.vmap(lambda k: inputs(k, plan.eval_steps - 1))(jax.random.split(k_eval, plan.num_ics)),
     )

@@ -18,6 +18,7 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import chunks as chunks_lib
 from tcblran_jax import claim as claim_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
@@ -58,10 +59,7 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
             per_channel_scaling=d.per_channel_scaling, min_samples=max(cfg.model.k_m, cfg.model.k_tm) + 1,
             split=split or d.split, eval_steps=d.eval_steps, stop=cfg.train.early_stopping,
         )
-    try:
-        system = systems_lib.make_system(s.name, s.params, s._target_)
-    except ValueError as err:
-        raise config_lib.ConfigError(str(err)) from None
+    system = simulated_system(cfg)
     if len(s.x0) != system.state_dim:
         raise config_lib.ConfigError(f"system.x0 has {len(s.x0)} entries, system {system.name!r} has {system.state_dim} states")
     try:
@@ -78,16 +76,21 @@ def build_dataset(cfg: config_lib.Config, split: str | None = None) -> data_lib.
         raise config_lib.ConfigError(f"{err} (system={s.name}, system.x0={list(s.x0)})") from None
 
 
+def simulated_system(cfg: config_lib.Config) -> systems_lib.ControlAffineSystem:
+    """The config's system (`system.name`, `system.params`, `system._target_`); a bad one is a `ConfigError`."""
+    try:
+        return systems_lib.make_system(cfg.system.name, cfg.system.params, cfg.system._target_)
+    except ValueError as err:
+        raise config_lib.ConfigError(str(err)) from None
+
+
 def data_shapes(cfg: config_lib.Config) -> data_lib.Dataset | None:
     """Zeros shaped like a simulated run's training data (its trajectories and early stopping's
-    held-out ones): what its step compiles for. None for a data file, or a system `build_dataset` refuses."""
+    held-out ones): what its step compiles for. None for a data file."""
     s, d = cfg.system, cfg.data
     if s.name == "from_file":
         return None
-    try:
-        system = systems_lib.make_system(s.name, s.params, s._target_)
-    except ValueError:
-        return None
+    system = simulated_system(cfg)
     y, u = np.zeros((s.n_train, s.lift_dim)), np.zeros((s.n_train - 1, system.input_dim))
     return data_lib.Dataset(y_train=y, u_train=u, scaler=data_lib.Scaler(np.float64(-1.0), np.float64(2.0)),
                             state_basis=np.zeros((s.lift_dim, system.state_dim)), dt=s.dt, eval_y=None, eval_u=None,
@@ -95,14 +98,15 @@ def data_shapes(cfg: config_lib.Config) -> data_lib.Dataset | None:
                             stop_train=((y, u),) * int(cfg.train.early_stopping))
 
 
-def compile_before_data(cfg: config_lib.Config, pool) -> trainer_lib.Ahead | None:
-    """Start compiling a simulated run's first chunk from its config alone (`trainer.compile_before_data`),
+def compile_before_data(cfg: config_lib.Config, pool) -> chunks_lib.Ahead | None:
+    """Start compiling a simulated run's first chunk from its config alone (`chunks.compile_before_data`),
     where its pieces fit nothing on the data (their spec does not depend on it); None otherwise."""
     shapes = data_shapes(cfg)
     if shapes is None or model_lib.fits_data(model_spec(cfg, shapes)):
         return None
     spec, start = fitted_model(cfg, shapes)
-    return trainer_lib.compile_before_data(cfg, shapes, step_config(cfg, shapes, spec), start, pool)
+    run_plan = trainer_lib.plan(cfg, step_config(cfg, shapes, spec), fingerprint="")
+    return chunks_lib.compile_before_data(cfg, shapes, run_plan, start, pool)
 
 
 def file_evaluation(cfg: config_lib.Config) -> tuple[config_lib.Config, list[str]]:

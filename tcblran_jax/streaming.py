@@ -149,7 +149,7 @@ def end_epoch(state, sums, epoch, hyper, stop=None, *, cfg, mesh: Mesh | None, b
 
 
 class StreamedEpochs:
-    """Chunks of epochs over `parts`, as `trainer.ResidentChunks` runs them on resident data:
+    """Chunks of epochs over `parts`, as `chunks.ResidentChunks` runs them on resident data:
     `compile(state, first_epoch, n)` builds the part's and the epoch end's programs (once, whatever
     `n`), and `(state, first_epoch, n)` -> `(state, metrics (S, n))`."""
 

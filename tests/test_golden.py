@@ -16,7 +16,7 @@ import pytest
 
 from tcblran_jax import config as config_lib
 from tcblran_jax import run as run_lib
-from tcblran_jax import trainer as trainer_lib
+from tcblran_jax import chunks as chunks_lib
 
 GOLDEN_OVERRIDES = {"train": {"seeds": 2, "epochs": 60}, "model": {"hidden": 16}, "peers": ["dmdc"],
                     "run": {"log_every": 30, "checkpoint_every": 30, "checkpoint_min_s": 0, "devices": 1, "batching": "vmap"}}
@@ -61,8 +61,8 @@ def test_the_chunk_compiled_before_the_data_serves_the_run_and_changes_no_number
     (so it compiled its own after the data) give the same metrics and scores."""
     overrides = GOLDEN_OVERRIDES | {"train": {"seeds": 2, "epochs": 10},
                                     "run": GOLDEN_OVERRIDES["run"] | {"log_every": 5, "checkpoint_every": 5}}
-    adopted, adopt, before_data = [], trainer_lib._adopt, run_lib.compile_before_data
-    monkeypatch.setattr(trainer_lib, "_adopt", lambda chunks, ahead, n: (adopted.append(n), adopt(chunks, ahead, n)))
+    adopted, adopt, before_data = [], chunks_lib._adopt, run_lib.compile_before_data
+    monkeypatch.setattr(chunks_lib, "_adopt", lambda chunks, ahead, n: (adopted.append(n), adopt(chunks, ahead, n)))
     took = run_lib.train_and_evaluate(config_lib.to_config(overrides), str(tmp_path / "took"))
     assert adopted == [5]
     monkeypatch.setattr(run_lib, "compile_before_data",

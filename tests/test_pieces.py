@@ -203,6 +203,7 @@ def test_the_least_squares_operator_trains_its_lift_through_the_fit_and_refits_o
 
 
 def test_early_stopping_keeps_the_lowest_validation_error_never_worse_than_the_classical_start(tmp_path):
+    from tcblran_jax import chunks as chunks_lib
     from tcblran_jax import trainer as trainer_lib
     from tcblran_jax import train as train_lib
 
@@ -215,7 +216,7 @@ def test_early_stopping_keeps_the_lowest_validation_error_never_worse_than_the_c
     spec, start = run_lib.fitted_model(cfg, dataset)
     step = run_lib.step_config(cfg, dataset, spec)
     plan = trainer_lib.plan(cfg, step, "")
-    initial = trainer_lib.fresh_state(cfg, step, start, trainer_lib.device_stop_windows(dataset, plan)).best.error
+    initial = trainer_lib.fresh_state(cfg, step, start, chunks_lib.device_stop_windows(dataset, plan)).best.error
     kept, epochs = (np.asarray(results["early_stopping"][k]) for k in ("validation_error", "epoch"))
     candidates = np.concatenate([initial[None], per_epoch])  # epoch 0 is the classical start
     np.testing.assert_allclose(kept, candidates.min(axis=0), rtol=1e-6)
@@ -223,11 +224,12 @@ def test_early_stopping_keeps_the_lowest_validation_error_never_worse_than_the_c
     assert np.all(kept <= initial)
     loaded = loading.load_run(str(tmp_path))  # the run keeps, saves and scores the chosen parameters
     first = jax.tree.map(lambda a: a[0], loaded.params)
-    stop = jax.tree.map(jnp.asarray, trainer_lib.device_stop_windows(dataset, plan))
+    stop = jax.tree.map(jnp.asarray, chunks_lib.device_stop_windows(dataset, plan))
     np.testing.assert_allclose(float(train_lib.validation_error(step, first, stop)), kept[0], rtol=1e-5)
 
 
 def test_early_stopping_on_input_correlation_adds_the_held_out_errors_cross_correlation_with_the_inputs():
+    from tcblran_jax import chunks as chunks_lib
     from tcblran_jax import trainer as trainer_lib
     from tcblran_jax import train as train_lib
 
@@ -236,7 +238,7 @@ def test_early_stopping_on_input_correlation_adds_the_held_out_errors_cross_corr
     dataset = run_lib.build_dataset(cfg)
     spec, start = run_lib.fitted_model(cfg, dataset)
     step = run_lib.step_config(cfg, dataset, spec)
-    stop_np = trainer_lib.device_stop_windows(dataset, trainer_lib.plan(cfg, step, ""))
+    stop_np = chunks_lib.device_stop_windows(dataset, trainer_lib.plan(cfg, step, ""))
     stop = jax.tree.map(jnp.asarray, stop_np)
     params = jax.tree.map(lambda a: a[0], trainer_lib.fresh_state(cfg, step, start, stop).params)
     z = model_lib.latent_rollout(spec, params, model_lib.encode(spec, params, stop[0][:, 0]), stop[1][:, :4])

@@ -38,6 +38,7 @@ class ControlGridConfig:
     tasks: list[str] = dataclasses.field(default_factory=lambda: list(control_grid.TASKS))
     models: list[str] = dataclasses.field(default_factory=lambda: list(MODELS))  # conf/model options to train
     variants: list[str] = dataclasses.field(default_factory=list)  # conf/experiment variants, each on model=tcblran
+    pick: list[str] = dataclasses.field(default_factory=list)  # per cell, `picked`: of these variants' chosen controllers, the one its validation loops favour
     train: bool = True  # false: study only the runs that are already trained
     train_overrides: list[str] = dataclasses.field(default_factory=list)  # for experiments.reproduce
     control: ControlSettings = dataclasses.field(default_factory=ControlSettings)
@@ -71,7 +72,7 @@ def train(cfg, regime: str) -> None:
 def run(cfg) -> str:
     """The command: train what is missing, study every run, write the summary; its Markdown."""
     variants = sorted(f[: -len(".yaml")] for f in os.listdir(os.path.join(experiments.CONF_DIR, "experiment")))
-    check_choices(cfg, _CHOICES | {"variants": variants}, may_be_empty=("models", "variants"))
+    check_choices(cfg, _CHOICES | {"variants": variants, "pick": variants}, may_be_empty=("models", "variants", "pick"))
     make_setting = settings_maker(OmegaConf.to_object(cfg.control))
     make_setting(control_grid.TASKS[0], 1.0)  # bad control values are refused before any training
     for regime in cfg.regimes:  # a finished study made with other settings is refused before any training
@@ -86,7 +87,7 @@ def run(cfg) -> str:
         runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises))
         for task in cfg.tasks:
             control_grid.run_studies(cfg.out, regime, task, runs, make_setting)
-    return control_grid.write_summary(cfg.out, command, time.perf_counter() - t0)[1]
+    return control_grid.write_summary(cfg.out, command, time.perf_counter() - t0, list(cfg.pick))[1]
 
 
 @one_line_config_errors

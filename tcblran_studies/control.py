@@ -32,7 +32,7 @@ from tcblran_jax.control.mpc import MPC, plan
 from tcblran_jax.evaluate import json_list, stats
 from tcblran_jax.learned import LearnedModel
 from tcblran_jax.loading import from_run, read_results
-from tcblran_studies.control_choice import Choice, check_disjoint, choose, initial_params
+from tcblran_studies.control_choice import CHOSEN, Choice, check_disjoint, choose, initial_params
 
 _plan = jax.jit(plan, static_argnums=0)  # one compile per controller shape, across runs
 
@@ -135,7 +135,7 @@ def controllers(dataset, system, model, cfg, seeds: int | None, anchors: bool = 
     if cfg.model.ensemble != "none":
         out[f"{cfg.model.name}_{cfg.model.ensemble}"] = control_lib.learned_predictor(model, Q, str(cfg.model.ensemble))
     if chosen is not None:
-        out[f"{cfg.model.name}_chosen"] = control_lib.learned_predictor(chosen, Q)
+        out[f"{cfg.model.name}{CHOSEN}"] = control_lib.learned_predictor(chosen, Q)
     return out
 
 

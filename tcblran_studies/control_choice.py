@@ -24,6 +24,8 @@ from tcblran_jax import trainer as trainer_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.learned import LearnedModel
 
+CHOSEN = "_chosen"  # a chosen controller is named `<model>_chosen`, its study's folder `<run>_<task>_chosen`
+
 
 @dataclasses.dataclass(frozen=True)
 class Choice:

@@ -3,7 +3,9 @@
 Layout: `OUT/<regime>/runs/<run>` (trained by `experiments.reproduce`), `OUT/<regime>/control/
 <run>_<task>/` (one study each, skipped when its `control.json` exists: the grid resumes; with
 `control.choose=true`, `<run>_<task>_chosen/`), and
-`OUT/control_summary.json` / `.md`.
+`OUT/control_summary.json` / `.md`. With `pick`, each cell also gets the controller `picked`: of the
+named variants' chosen controllers, the one whose choice's own validation loops scored lower (a
+choice between trained model classes by closed-loop validation, docs/control_learning.md §3).
 """
 
 from __future__ import annotations
@@ -11,13 +13,17 @@ from __future__ import annotations
 import dataclasses
 import glob
 import json
+import math
 import os
+
+import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.loading import read_results
 from tcblran_studies import control as study_lib
 from tcblran_studies import control_report
+from tcblran_studies.control_choice import CHOSEN
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 from tcblran_studies.machine import cpu_model
 from tcblran_studies.tables import fmt, markdown_table
@@ -26,6 +32,7 @@ REGIMES = ("paper", "control_data")  # `control_data` is conf/experiment/control
 TASKS = ("track", "regulate")
 DATA_SECTIONS = ("system", "noise", "data")  # the recorded config's sections that make the training data
 ANCHORS = ("oracle", "edmdc", "bilinear_edmd")  # the upper bound and the classical MPCs, before the learned ones
+PICKED = "picked"  # the controller `pick` picks per cell among chosen controllers
 
 
 def run_dirs(out: str, regime: str, systems, noises) -> list[str]:
@@ -41,7 +48,7 @@ def run_dirs(out: str, regime: str, systems, noises) -> list[str]:
 def study_dir(out: str, regime: str, run_dir: str, task: str, chosen: bool = False) -> str:
     """A study's folder; a study with the closed-loop choice (`control.choose`) has its own, beside
     the run's plain study."""
-    return os.path.join(out, regime, "control", f"{os.path.basename(run_dir)}_{task}{'_chosen' if chosen else ''}")
+    return os.path.join(out, regime, "control", f"{os.path.basename(run_dir)}_{task}{CHOSEN if chosen else ''}")
 
 
 def setting_dir(out: str, regime: str, run_dir: str, setting: study_lib.Setting) -> str:
@@ -128,6 +135,28 @@ def summary(out: str) -> dict:
         for name, m in r["methods"].items():
             row["methods"].setdefault(name, {k: m[k] for k in ("error", "relative_to_none", "bound_violations")}
                                       | {k: m[k] for k in ("solve_ms", "members") if k in m})
+            if name.endswith(CHOSEN) and r.get("choice"):
+                row.setdefault("choice_scores", {})[name] = choice_score(r["choice"])
+    return rows
+
+
+def choice_score(record: dict) -> float:
+    """A chosen controller's score on its choice's own validation states: the median over its seeds
+    of each seed's chosen candidate's median error relative to no control (inf where undefined)."""
+    best = [min(math.inf if e is None else e for e in row) for row in record["validation_relative_to_none"]]
+    return float(np.median(best))
+
+
+def pick(rows: dict, variants) -> dict:
+    """`rows` with, in each cell, `picked`: the chosen controller of `variants` (conf/experiment
+    names, in order of precedence on ties) whose choice scored lower on its validation states.
+    Only validation numbers decide; a cell without any of them gets none."""
+    for row in rows.values():
+        scores = row.get("choice_scores", {})
+        found = [f"{v}{CHOSEN}" for v in variants if f"{v}{CHOSEN}" in scores and f"{v}{CHOSEN}" in row["methods"]]
+        if found:
+            best = min(found, key=lambda name: (scores[name], found.index(name)))
+            row["methods"][PICKED] = row["methods"][best] | {"picked": best}
     return rows
 
 
@@ -158,9 +187,10 @@ def summary_table(rows: dict) -> str:
     return markdown_table(header, lines)
 
 
-def write_summary(out: str, command: str, wall_s: float | None) -> tuple[dict, str]:
-    """`out/control_summary.{json,md}` of every study under `out`; the summary and its Markdown."""
-    rows = summary(out)
+def write_summary(out: str, command: str, wall_s: float | None, variants=()) -> tuple[dict, str]:
+    """`out/control_summary.{json,md}` of every study under `out` (with `picked` among `variants`'
+    chosen controllers, where given); the summary and its Markdown."""
+    rows = pick(summary(out), variants)
     studies_s = sum(r["studies_wall_s"] for r in rows.values())
     doc = {"command": command, "wall_s": wall_s, "studies_wall_s": studies_s, "machine": cpu_model(), "settings": rows}
     ckpt_lib.write_json_atomic(os.path.join(out, "control_summary.json"), doc)

@@ -25,12 +25,12 @@ import os
 import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_studies.control_choice import CHOSEN  # a candidate studied with control.choose=true: its runs are its model's
 from tcblran_studies.tables import fmt, markdown_table
 
 CANDIDATES = ("classical_ft", "classical_b", "classical_xcorr", "classical_lstsq", "tcblran_h20")  # conf/experiment
 BASE = "tcblran"  # competes too
 ANCHOR = "edmdc"
-CHOSEN = "_chosen"  # a candidate studied with control.choose=true: its seeds' runs are its model's
 MARGIN = 0.01
 RESULTS = "selection"  # the files' stem: selection.json, selection.md
 

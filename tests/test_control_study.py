@@ -96,7 +96,8 @@ def test_the_grid_command_without_training_summarises_what_it_finds(tmp_path):
 
 
 @pytest.mark.parametrize("field, value, message", [("systems", ["pendulm"], "systems="), ("tasks", ["steer"], "tasks="),
-                                               ("regimes", [], "regimes="), ("control", {"horizon": 0}, "control.horizon=0")])
+                                               ("regimes", [], "regimes="), ("control", {"horizon": 0}, "control.horizon=0"),
+                                               ("pick", ["classical_fx"], "pick=")])
 def test_the_grid_command_refuses_bad_arguments_before_training(field, value, message, monkeypatch):
     monkeypatch.setattr(grid_command, "train", lambda *a: pytest.fail("trained before refusing"))
     cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig), {field: value})

@@ -153,9 +153,9 @@ def pick(rows: dict, variants) -> dict:
     Only validation numbers decide; a cell without any of them gets none."""
     for row in rows.values():
         scores = row.get("choice_scores", {})
-        found = [f"{v}{CHOSEN}" for v in variants if f"{v}{CHOSEN}" in scores and f"{v}{CHOSEN}" in row["methods"]]
+        found = [name for name in (f"{v}{CHOSEN}" for v in variants) if name in scores]  # scored: in the row
         if found:
-            best = min(found, key=lambda name: (scores[name], found.index(name)))
+            best = min(found, key=scores.get)  # the first of equal scores
             row["methods"][PICKED] = row["methods"][best] | {"picked": best}
     return rows
 

@@ -15,15 +15,18 @@ import os
 import subprocess
 import sys
 import time
+from typing import Optional
 
 import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from experiments.control import ControlSettings, setting
+from tcblran_jax.config import ConfigError
 from tcblran_jax.cli import ToolRun, check_choices, invocation, one_line_config_errors, refuse_bad_input
 from tcblran_studies import control_grid
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
+from tcblran_studies.machine import usable_cores
 
 _CHOICES = {"systems": SYSTEMS, "noises": NOISES, "regimes": control_grid.REGIMES, "tasks": control_grid.TASKS,
             "models": MODELS}
@@ -40,6 +43,7 @@ class ControlGridConfig:
     variants: list[str] = dataclasses.field(default_factory=list)  # conf/experiment variants, each on model=tcblran
     pick: list[str] = dataclasses.field(default_factory=list)  # per cell, `picked`: of these variants' chosen controllers, the one its validation loops favour
     train: bool = True  # false: study only the runs that are already trained
+    jobs: Optional[int] = None  # studies at once, each in its own process (None: one per usable core; 1: this process)
     train_overrides: list[str] = dataclasses.field(default_factory=list)  # for experiments.reproduce
     control: ControlSettings = dataclasses.field(default_factory=ControlSettings)
     run: ToolRun = dataclasses.field(default_factory=ToolRun)  # run.debug=true: tracebacks
@@ -73,6 +77,8 @@ def run(cfg) -> str:
     """The command: train what is missing, study every run, write the summary; its Markdown."""
     variants = sorted(f[: -len(".yaml")] for f in os.listdir(os.path.join(experiments.CONF_DIR, "experiment")))
     check_choices(cfg, _CHOICES | {"variants": variants, "pick": variants}, may_be_empty=("models", "variants", "pick"))
+    if cfg.jobs is not None and cfg.jobs < 1:
+        raise ConfigError(f"jobs={cfg.jobs} must be >= 1 (studies at once), or null for one per usable core")
     make_setting = settings_maker(OmegaConf.to_object(cfg.control))
     make_setting(control_grid.TASKS[0], 1.0)  # bad control values are refused before any training
     for regime in cfg.regimes:  # a finished study made with other settings is refused before any training
@@ -85,8 +91,7 @@ def run(cfg) -> str:
         if cfg.train:
             train(cfg, regime)
         runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises))
-        for task in cfg.tasks:
-            control_grid.run_studies(cfg.out, regime, task, runs, make_setting)
+        control_grid.run_studies(cfg.out, regime, list(cfg.tasks), runs, make_setting, jobs=cfg.jobs or usable_cores())
     return control_grid.write_summary(cfg.out, command, time.perf_counter() - t0, list(cfg.pick))[1]
 
 

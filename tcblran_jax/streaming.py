@@ -105,7 +105,9 @@ def _train_part(state, sums, part: Series, num_blocks, epoch, part_index, hyper,
     def body(carry, i):
         def step(carry):
             st, total = carry
-            st, metrics = train_lib.train_step(st, train_lib.batch_of(part, order[i] * m, m, horizon), epoch, cfg=cfg)
+            batch = train_lib.batch_of(part, order[i] * m, m, horizon)
+            # a part's last step stores the operator's fit, so the epoch's last (that of its last part) does
+            st, metrics = train_lib.train_step(st, batch, epoch, cfg=cfg, store=i == num_blocks - 1)
             return st, jax.tree.map(jnp.add, total, metrics)
 
         # `i` is the same for every seed, so under vmap this stays a branch: padding slots cost nothing

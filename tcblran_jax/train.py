@@ -216,15 +216,35 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
 
 
-def train_step(state: TrainState, batch: Windows, epoch, *, cfg: StepConfig) -> tuple[TrainState, dict]:
-    """Loss, gradients, clipping and AdamW update for one seed; `(state, metrics)`."""
+def stores_once_per_epoch(cfg: StepConfig) -> bool:
+    """Whether the operator's `project` may run only at an epoch's last step: it stores the fit that
+    `for_batch` redoes on every batch (`Operator.stores_fit`), which the loss never reads, and no
+    parameter average (`ema_decay`) reads it after each step either. What reads it (validation,
+    checkpoints, the final refit) comes after the epoch, so the stored values are the same."""
+    return cfg.spec.operator.stores_fit and cfg.ema_decay == 0
+
+
+def _project(cfg: StepConfig, params, batch: Windows, store):
+    """`params` after the operator's `project` on `batch`; skipped (a branch) where `store` is false
+    and `stores_once_per_epoch(cfg)`."""
+    def project(p):
+        return cfg.spec.operator.project(cfg.spec, p, lambda ys: model_lib.encode(cfg.spec, p, ys), batch)
+
+    if not stores_once_per_epoch(cfg):
+        return project(params)
+    return jax.lax.cond(store, project, lambda p: p, params)
+
+
+def train_step(state: TrainState, batch: Windows, epoch, *, cfg: StepConfig, store=True) -> tuple[TrainState, dict]:
+    """Loss, gradients, clipping and AdamW update for one seed; `(state, metrics)`. `store`: whether
+    this step must leave the operator's stored fit (`stores_once_per_epoch`): the epoch's last does."""
     tc_on = epoch >= cfg.tc_start_epoch
     (loss, terms), grads = jax.value_and_grad(losses_lib.total_loss, argnums=1, has_aux=True)(
         cfg.spec, state.params, batch, cfg.weights, tc_on
     )
     updates, opt_state = cfg.optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    params = cfg.spec.operator.project(cfg.spec, params, lambda ys: model_lib.encode(cfg.spec, params, ys), batch)
+    params = _project(cfg, params, batch, store)
     ok = jnp.isfinite(loss) & _all_finite(params) & ~state.diverged
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
     newly_diverged = ~ok & ~state.diverged
@@ -250,10 +270,12 @@ def run_epochs(state: TrainState, windows: Windows, first_epoch, *, cfg: StepCon
     def epoch_body(state, epoch):
         order = jax.random.permutation(jax.random.fold_in(key, epoch), cfg.num_blocks)
 
-        def block_body(state, block):
-            return train_step(state, batch_of(windows, block * m, m, cfg.weights.horizon), epoch, cfg=cfg)
+        def block_body(state, xs):
+            block, last = xs
+            return train_step(state, batch_of(windows, block * m, m, cfg.weights.horizon), epoch, cfg=cfg, store=last)
 
-        state, metrics = jax.lax.scan(block_body, state, order)
+        last = jnp.arange(cfg.num_blocks) == cfg.num_blocks - 1
+        state, metrics = jax.lax.scan(block_body, state, (order, last))
         metrics = jax.tree.map(jnp.mean, metrics)
         if stop is not None:
             state, metrics["loss/validation"] = keep_best(state, cfg, stop, epoch + 1)

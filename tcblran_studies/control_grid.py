@@ -14,7 +14,9 @@ import dataclasses
 import glob
 import json
 import math
+import multiprocessing
 import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
@@ -98,26 +100,53 @@ def _first_difference(got, want, prefix: str = ""):
     return None if got == want else (prefix.rstrip("."), got, want)
 
 
-def run_studies(out: str, regime: str, task: str, run_dirs_: list[str], make_setting, log=print) -> None:
-    """Study each run on `task` (in this process: runs of one shape share compiled loops). The
-    oracle and the classical peers depend only on the training data, so they run in the first
-    study of each group of runs trained on the same data, not in every one. A finished study is
-    reused where its settings are these (`check_existing`)."""
-    check_existing(out, regime, task, run_dirs_, make_setting)
-    anchored = set()
-    for run_dir in run_dirs_:
-        cfg = read_results(run_dir)["config"]
-        data = json.dumps([cfg[k] for k in DATA_SECTIONS], sort_keys=True)
-        first = data not in anchored
-        anchored.add(data)
-        setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=first)
-        target = setting_dir(out, regime, run_dir, setting)
-        if os.path.isfile(os.path.join(target, control_report.RESULTS)):
-            continue
-        results, trajectories, reference = study_lib.study(run_dir, setting)
-        results["regime"] = regime
-        control_report.write_study(target, results, trajectories, reference)
-        log(f"{regime} {os.path.basename(run_dir)} {task}: {results['wall_s']:.0f} s")
+def run_studies(out: str, regime: str, tasks, run_dirs_: list[str], make_setting, log=print, jobs: int = 1) -> None:
+    """Study each run on each of `tasks` that has no finished study, `jobs` studies at once (each in
+    its own process; 1: all in this one, where runs of one shape share compiled loops); each study
+    is written as it finishes."""
+    todo = pending_studies(out, regime, tasks, run_dirs_, make_setting)
+    if jobs == 1 or len(todo) <= 1:
+        for job in todo:
+            log(study_into(*job))
+        return
+    # fresh ("spawn") processes, which inherit the environment (XLA's flags, the compilation cache);
+    # joblib's loky would restart a worker whose memory grows by 300 MB, as a study's compiled loops do
+    with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(study_into, *job) for job in todo]
+        try:
+            for future in as_completed(futures):
+                log(future.result())
+        except BaseException:
+            pool.shutdown(cancel_futures=True)  # the studies written so far stay
+            raise
+
+
+def pending_studies(out: str, regime: str, tasks, run_dirs_: list[str], make_setting) -> list[tuple]:
+    """`(regime, run_dir, setting, target)` of each study still to make. The oracle and the classical
+    peers depend only on the training data, so they run in the first study of each group of runs
+    trained on the same data, not in every one. A finished study is reused where its settings are
+    these (`check_existing`)."""
+    todo = []
+    for task in tasks:
+        check_existing(out, regime, task, run_dirs_, make_setting)
+        anchored = set()
+        for run_dir in run_dirs_:
+            cfg = read_results(run_dir)["config"]
+            data = json.dumps([cfg[k] for k in DATA_SECTIONS], sort_keys=True)
+            setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=data not in anchored)
+            anchored.add(data)
+            target = setting_dir(out, regime, run_dir, setting)
+            if not os.path.isfile(os.path.join(target, control_report.RESULTS)):
+                todo.append((regime, run_dir, setting, target))
+    return todo
+
+
+def study_into(regime: str, run_dir: str, setting: study_lib.Setting, target: str) -> str:
+    """`run_dir`'s study on `setting`, written into `target`; its log line."""
+    results, trajectories, reference = study_lib.study(run_dir, setting)
+    results["regime"] = regime
+    control_report.write_study(target, results, trajectories, reference)
+    return f"{regime} {os.path.basename(run_dir)} {setting.task}: {results['wall_s']:.0f} s"
 
 
 def summary(out: str) -> dict:

@@ -68,8 +68,16 @@ def test_the_grid_summary_reads_the_studies(run_dir, tmp_path):
     out = os.path.dirname(os.path.dirname(os.path.dirname(run_dir)))
     make = grid_command.settings_maker(command.ControlSettings(num_ics=2, steps=3, seeds=1, horizon=2))
     shutil.copytree(run_dir, run_dir + "_copy")  # a second run trained on the same data
+    alone = tmp_path / "alone"
+    shutil.copytree(os.path.join(out, "paper", "runs"), alone / "paper" / "runs")
     runs = control_grid.run_dirs(out, "paper", ["pendulum"], ["clean"])
-    control_grid.run_studies(out, "paper", "regulate", runs, make, log=lambda _: None)
+    control_grid.run_studies(out, "paper", ["regulate"], runs, make, log=lambda _: None, jobs=2)
+    control_grid.run_studies(str(alone), "paper", ["regulate"], control_grid.run_dirs(str(alone), "paper", ["pendulum"],
+                             ["clean"]), make, log=lambda _: None, jobs=1)
+    for r in runs:  # two worker processes make what this process makes, to the last digit
+        parallel, serial = (json.loads(pathlib.Path(control_grid.study_dir(o, "paper", r, "regulate"),
+                                                    control_report.RESULTS).read_text())["methods"] for o in (out, str(alone)))
+        assert {k: m["per_ic"] for k, m in parallel.items()} == {k: m["per_ic"] for k, m in serial.items()}
     methods = [set(json.loads(pathlib.Path(control_grid.study_dir(out, "paper", r, "regulate"), control_report.RESULTS)
                               .read_text())["methods"]) for r in runs]
     assert {"oracle", "edmdc", "bilinear_edmd"} <= methods[0] and not methods[1] & {"oracle", "edmdc", "bilinear_edmd"}
@@ -97,7 +105,7 @@ def test_the_grid_command_without_training_summarises_what_it_finds(tmp_path):
 
 @pytest.mark.parametrize("field, value, message", [("systems", ["pendulm"], "systems="), ("tasks", ["steer"], "tasks="),
                                                ("regimes", [], "regimes="), ("control", {"horizon": 0}, "control.horizon=0"),
-                                               ("pick", ["classical_fx"], "pick=")])
+                                               ("pick", ["classical_fx"], "pick="), ("jobs", 0, "jobs=0")])
 def test_the_grid_command_refuses_bad_arguments_before_training(field, value, message, monkeypatch):
     monkeypatch.setattr(grid_command, "train", lambda *a: pytest.fail("trained before refusing"))
     cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig), {field: value})

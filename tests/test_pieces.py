@@ -268,3 +268,22 @@ def test_an_optax_optimiser_by_name_is_the_one_the_step_uses(dataset):
     with pytest.raises(ConfigError, match="name='nope' is not an optax optimiser"):
         run_lib.step_config(config_lib.to_config(TINY | {"train": {"optimizer": {
             "_target_": "tcblran_jax.pieces.Optax", "name": "nope"}}}), dataset)
+
+
+def test_the_least_squares_fit_stored_once_per_epoch_is_the_one_stored_after_every_step(tmp_path, monkeypatch):
+    """`stores_fit`: the fit `project` stores only after an epoch's last step (the loss refits on
+    every batch) leaves every epoch's parameters, validation error and kept epoch bit for bit."""
+    model = {"lift": {"_target_": "tcblran_jax.pieces.DictionaryLift", "rank": 2, "degree": 2},
+             "readout": {"_target_": "tcblran_jax.pieces.LinearReadout", "start": "lstsq"},
+             "operator": {"_target_": "tcblran_jax.pieces.LeastSquaresOperator", "ridge": 1e-3}, "hidden": 16}
+    cfg = config_lib.to_config(TINY | {"model": model, "train": TINY["train"] | {"early_stopping": True, "batch_size": 8}})
+    runs = {}
+    for every_step in (False, True):
+        monkeypatch.setattr(pieces.LeastSquaresOperator, "stores_fit", not every_step)
+        jax.clear_caches()  # the compiled chunks are keyed by the config, which the attribute is not part of
+        out = tmp_path / str(every_step)
+        results = run_lib.train_and_evaluate(cfg, str(out))
+        runs[every_step] = (results["early_stopping"], (out / "metrics.jsonl").read_text(),
+                            jax.tree.map(np.asarray, loading.load_run(str(out)).params))
+    assert runs[False][:2] == runs[True][:2]
+    jax.tree.map(np.testing.assert_array_equal, runs[False][2], runs[True][2])

@@ -121,6 +121,7 @@ class Operator:
     solves = False  # True where it solves linear systems (LAPACK): training then runs on one host device
     uses_data = False  # True where `init` reads the training data's latents (`encoded`)
     refits = False  # True where `finalize` changes the parameters
+    stores_fit = False  # True where `project` only stores the fit `for_batch` redoes: then only an epoch's last step runs it
 
     def check(self, spec) -> None:
         """Refuse (a `ValueError`) a spec this piece cannot serve."""

@@ -119,6 +119,7 @@ class LeastSquaresOperator(Operator):
     refit: bool = True
     solves = True
     uses_data = True
+    stores_fit = True
 
     @property
     def refits(self) -> bool:

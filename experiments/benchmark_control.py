@@ -15,7 +15,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
 
 from tcblran_bench import control as bench
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax.cli import ToolRun, one_line_config_errors, refuse_bad_input
 from tcblran_jax.config import ConfigError
 
@@ -42,7 +42,7 @@ def main(cfg) -> None:
         raise ConfigError("missing argument run_dir=... (run_dir=null with table_runs=[...] times only the tables)")
     results = bench.results(cfg.run_dir, list(cfg.table_runs), steps=cfg.steps, solves=cfg.solves, seeds=cfg.seeds)
     if cfg.json:
-        ckpt_lib.write_json_atomic(cfg.json, results)
+        atomic.write_json_atomic(cfg.json, results)
     print(bench.table(results))
 
 

@@ -26,7 +26,7 @@ import jax
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf, read_write
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import config as config_lib
 from tcblran_jax import folder as folder_lib
 from tcblran_jax import run as run_lib
@@ -90,7 +90,7 @@ def hydra_record(task_cfg) -> dict[str, str]:
 def write_record(record: dict[str, str], out_dir: str) -> None:
     """Write `hydra_record`'s files into `out_dir/.hydra/` (once the run owns the folder)."""
     for name, text in record.items():
-        ckpt_lib.write_atomic(os.path.join(out_dir, RECORD, name), text)
+        atomic.write_atomic(os.path.join(out_dir, RECORD, name), text)
 
 
 def job_log(out_dir: str) -> tuple[str, ...]:

@@ -17,11 +17,12 @@ import shutil
 from typing import Callable
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax.config import ConfigError
 from tcblran_jax.folder import BOOKKEEPING, MANIFEST
 from tcblran_jax.loading import RESULTS
 
-TEMPORARY = ".tmp-"  # how checkpoint.write_bytes_atomic's temporary files begin (they end with the file's name)
+TEMPORARY = ".tmp-"  # how atomic.write_bytes_atomic's temporary files begin (they end with the file's name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,7 +46,7 @@ class Takeover:
         self._write_manifest(self.record)
 
     def _write_manifest(self, names: tuple[str, ...]) -> None:
-        ckpt_lib.write_json_atomic(os.path.join(self.out_dir, MANIFEST), {"written": sorted(set(names))})
+        atomic.write_json_atomic(os.path.join(self.out_dir, MANIFEST), {"written": sorted(set(names))})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +128,7 @@ def _verified(out_dir: str, is_project_record) -> bool:
     """Whether a folder without a manifest is a project run's: its results are a record the project
     wrote, or one of its checkpoints matches its digest."""
     results = os.path.join(out_dir, RESULTS)
-    if not os.path.islink(results) and is_project_record(ckpt_lib.read_json(results)):
+    if not os.path.islink(results) and is_project_record(atomic.read_json(results)):
         return True
     folder = os.path.join(out_dir, ckpt_lib.CHECKPOINTS)
     if os.path.islink(folder) or not os.path.isdir(folder):

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import model as model_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.data import DataError, Scaler
@@ -32,7 +32,7 @@ def export_npz(model: LearnedModel, path: str) -> None:
     """Write `model` to `path` (written as named, atomically) in the layout of `export.npz_arrays`."""
     buffer = io.BytesIO()
     np.savez(buffer, **npz_arrays(model))
-    ckpt_lib.write_bytes_atomic(path, buffer.getvalue())
+    atomic.write_bytes_atomic(path, buffer.getvalue())
 
 
 def _dims(shape) -> list:
@@ -54,9 +54,9 @@ def export_jax(model: LearnedModel, path: str, *, num_steps: int | None = None, 
     y0 = jax.ShapeDtypeStruct((n_batch, model.obs_dim), jnp.float32)
     u = jax.ShapeDtypeStruct((n_batch, steps, model.input_dim), jnp.float32)
     exported = jax.export.export(jax.jit(model.predict), platforms=platforms)(y0, u)
-    ckpt_lib.write_bytes_atomic(path, exported.serialize())
+    atomic.write_bytes_atomic(path, exported.serialize())
     out = exported.out_avals[0]
-    ckpt_lib.write_json_atomic(path + ".json", {
+    atomic.write_json_atomic(path + ".json", {
         "inputs": {"y0": _dims(y0.shape), "u": _dims(u.shape)}, "input_dtype": "float32",
         "output": _dims(out.shape), "output_dtype": str(out.dtype), "platforms": list(exported.platforms),
         "num_seeds": model.num_seeds, "diverged": list(model.diverged), "system": model.system,

@@ -22,6 +22,7 @@ import socket
 import filelock
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax.config import ConfigError
 from tcblran_jax.loading import RESULTS
 
@@ -60,7 +61,7 @@ def owned(out_dir: str):
     owner = os.path.join(out_dir, OWNER)
     previous = _read_bytes(owner)
     try:
-        ckpt_lib.write_atomic(owner, json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+        atomic.write_atomic(owner, json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
         yield
     finally:
         try:
@@ -83,7 +84,7 @@ def _put_back(path: str, data: bytes | None) -> None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(path)
     else:
-        ckpt_lib.write_bytes_atomic(path, data)
+        atomic.write_bytes_atomic(path, data)
 
 
 def in_use(folder: str) -> bool:
@@ -179,5 +180,5 @@ def _lock(folder: str) -> filelock.FileLock:
 
 
 def _holder(out_dir: str) -> str:
-    owner = ckpt_lib.read_json(os.path.join(out_dir, OWNER))
+    owner = atomic.read_json(os.path.join(out_dir, OWNER))
     return f"host {owner['host']}, pid {owner['pid']}" if {"host", "pid"} <= set(owner) else "holder unknown"

@@ -8,7 +8,7 @@ import os
 
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import episodes as episodes_lib
 from tcblran_jax import folder as folder_lib
@@ -76,5 +76,5 @@ def run(args: dict) -> dict:
                "seeds_in_mean": np.asarray(kept), "warnings": np.asarray(warnings, dtype=str)}
     buffer = io.BytesIO()
     np.savez(buffer, **out)
-    ckpt_lib.write_bytes_atomic(args["output"], buffer.getvalue())
+    atomic.write_bytes_atomic(args["output"], buffer.getvalue())
     return out

@@ -15,7 +15,7 @@ import math
 import os
 import statistics
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax.config import ConfigError
 
 CSV_FILE, TENSORBOARD_DIR, WANDB_DIR = "metrics.csv", "tensorboard", "wandb"  # wandb names its own folder
@@ -48,7 +48,7 @@ class CSVWriter:
         writer = csv.DictWriter(text, fieldnames=list(table[0]), lineterminator="\n")
         writer.writeheader()
         writer.writerows(table)
-        ckpt_lib.write_atomic(self.path, text.getvalue())
+        atomic.write_atomic(self.path, text.getvalue())
 
     def close(self) -> None:
         pass

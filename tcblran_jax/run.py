@@ -18,6 +18,7 @@ import numpy as np
 from omegaconf import OmegaConf
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import chunks as chunks_lib
 from tcblran_jax import claim as claim_lib
 from tcblran_jax import config as config_lib
@@ -287,7 +288,7 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
         on_claim(out_dir)
     for note in notes:  # logged once the folder is this run's (its job log opens at the first line)
         log.info(note)
-    ckpt_lib.write_atomic(os.path.join(out_dir, CONFIG), config_text(cfg, dataset))
+    atomic.write_atomic(os.path.join(out_dir, CONFIG), config_text(cfg, dataset))
     ckpts = ckpt_lib.Checkpoints(os.path.join(out_dir, trainer_lib.CHECKPOINTS))
     try:  # the last checkpoint is written while the run is evaluated, and on disk before its results
         state, train_info = trainer_lib.train(cfg, dataset, out_dir, ckpts, step_cfg, fp, clock, is_this_run, start,
@@ -300,9 +301,9 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
     if figures is not None and "evaluation" in results and failed is None:
         with clock.phase("figures"):
             figures(results, out_dir)
-    ckpt_lib.write_json_atomic(os.path.join(out_dir, TIMING), clock.timing() | train_info
+    atomic.write_json_atomic(os.path.join(out_dir, TIMING), clock.timing() | train_info
                                | {"backend": jax.default_backend()})
-    ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), results)  # last: the run is complete
+    atomic.write_json_atomic(os.path.join(out_dir, RESULTS), results)  # last: the run is complete
     loggers_lib.log_results(cfg.run.loggers, out_dir, results, results["config"], str(cfg.run.wandb_mode))
     if failed is not None:
         raise failed

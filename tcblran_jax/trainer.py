@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import chunks as chunks_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import devices as devices_lib
@@ -246,7 +247,7 @@ def train_chunks(cfg, plan: Plan, state, chunks, start: int, ckpts, metrics_path
                     host = {k: np.asarray(v) for k, v in metrics.items()}  # one transfer; no device op after it
                     new = metric_rows(host, epoch, plan.step_cfg)
                     lines += [json.dumps(row) for row in new]
-                    ckpt_lib.write_atomic(metrics_path, "\n".join(lines) + "\n")
+                    atomic.write_atomic(metrics_path, "\n".join(lines) + "\n")
                     for writer in writers:
                         writer.write(new)
                 epoch += n

@@ -13,7 +13,7 @@ import os
 
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import evaluate as eval_lib
 from tcblran_jax import run as run_lib
 from tcblran_jax.loading import from_run, read_results
@@ -173,10 +173,10 @@ def write_report(out_dir: str, runs: dict, compare: dict[str, str], *, allowed_t
     """Ablate every run into `out_dir/ablation.{json,md}`; the markdown, with the option grids of
     `compare` (`{name: folder}`, each ablated first) compared on validation."""
     table = ablate_grid(runs, allowed_targets=allowed_targets, log=log)
-    ckpt_lib.write_json_atomic(os.path.join(out_dir, ABLATION + ".json"), table)
+    atomic.write_json_atomic(os.path.join(out_dir, ABLATION + ".json"), table)
     parts = [chosen_table(table), recommended_table(runs)]
     if compare:
         parts.append(compare_training_options(table, read_tables(compare)))
     text = "\n\n".join(parts)
-    ckpt_lib.write_atomic(os.path.join(out_dir, ABLATION + ".md"), text + "\n")
+    atomic.write_atomic(os.path.join(out_dir, ABLATION + ".md"), text + "\n")
     return text

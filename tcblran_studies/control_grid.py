@@ -20,7 +20,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax.config import ConfigError
 from tcblran_jax.loading import read_results
 from tcblran_studies import control as study_lib
@@ -109,8 +109,10 @@ def run_studies(out: str, regime: str, tasks, run_dirs_: list[str], make_setting
         for job in todo:
             log(study_into(*job))
         return
-    # fresh ("spawn") processes, which inherit the environment (XLA's flags, the compilation cache);
-    # joblib's loky would restart a worker whose memory grows by 300 MB, as a study's compiled loops do
+    # fresh ("spawn") processes that inherit this one's environment (XLA's flags, the compilation
+    # cache). Not joblib's loky: it sets OPENBLAS_NUM_THREADS=1 in its workers, where NumPy's fits
+    # round differently (a grid's numbers moved, docs/control_learning.md §4), and it restarts a
+    # worker whose memory grows by 300 MB, as a study's compiled loops do
     with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(study_into, *job) for job in todo]
         try:
@@ -222,10 +224,10 @@ def write_summary(out: str, command: str, wall_s: float | None, variants=()) -> 
     rows = pick(summary(out), variants)
     studies_s = sum(r["studies_wall_s"] for r in rows.values())
     doc = {"command": command, "wall_s": wall_s, "studies_wall_s": studies_s, "machine": cpu_model(), "settings": rows}
-    ckpt_lib.write_json_atomic(os.path.join(out, "control_summary.json"), doc)
+    atomic.write_json_atomic(os.path.join(out, "control_summary.json"), doc)
     violations = sum(m["bound_violations"] for r in rows.values() for m in r["methods"].values())
     text = (f"# Control grid\n\n`{command}`\n\nMedian over initial states (and model seeds) of the closed-loop error "
             f"relative to no control (1 = no better than doing nothing, 0 = perfect). This command: {fmt(wall_s)} s; "
             f"the studies it found: {fmt(studies_s)} s, on {cpu_model()}; input-bound violations in all loops: {violations}.\n\n{summary_table(rows)}\n")
-    ckpt_lib.write_atomic(os.path.join(out, "control_summary.md"), text)
+    atomic.write_atomic(os.path.join(out, "control_summary.md"), text)
     return doc, text

@@ -10,7 +10,7 @@ import os
 
 import jax
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax.choices import Split
 from tcblran_jax.control import MPC, Task
 from tcblran_jax.loading import read_results
@@ -68,6 +68,6 @@ def write(out: str, rows: list[dict], command: str) -> str:
     text = (f"# Gauss-Newton iterations per control step, on validation trajectories\n\n`{command}`\n\n"
             "Median over initial states (and seeds) of the closed-loop error relative to no control.\n\n"
             + table(rows) + "\n")
-    ckpt_lib.write_json_atomic(out + ".json", {"command": command, "rows": rows})
-    ckpt_lib.write_atomic(out + ".md", text)
+    atomic.write_json_atomic(out + ".json", {"command": command, "rows": rows})
+    atomic.write_atomic(out + ".md", text)
     return text

@@ -9,7 +9,7 @@ import os
 
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_studies.tables import fmt, markdown_table
 
 RESULTS = "control.json"
@@ -53,14 +53,14 @@ def write_study(out_dir: str, results: dict, trajectories: dict, reference: np.n
     os.makedirs(out_dir, exist_ok=True)
     figure = [str(p) for p in closed_loop_figure(results, trajectories, reference, os.path.join(out_dir, FIGURE))]
     text = table(results)
-    ckpt_lib.write_atomic(os.path.join(out_dir, TABLE), text)
+    atomic.write_atomic(os.path.join(out_dir, TABLE), text)
     series = {name: np.asarray(m["error_vs_time_median"], np.float64) for name, m in results["methods"].items()}
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **series)
-    ckpt_lib.write_bytes_atomic(os.path.join(out_dir, SERIES), buffer.getvalue())
+    atomic.write_bytes_atomic(os.path.join(out_dir, SERIES), buffer.getvalue())
     scores = results | {"methods": {name: {k: v for k, v in m.items() if k != "error_vs_time_median"}
                                     for name, m in results["methods"].items()}}
-    ckpt_lib.write_json_atomic(os.path.join(out_dir, RESULTS), scores)  # last: its presence marks the study done
+    atomic.write_json_atomic(os.path.join(out_dir, RESULTS), scores)  # last: its presence marks the study done
     return [os.path.join(out_dir, RESULTS), os.path.join(out_dir, TABLE), os.path.join(out_dir, SERIES), *figure], text
 
 

@@ -24,7 +24,7 @@ import os
 
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_studies.control_choice import CHOSEN  # a candidate studied with control.choose=true: its runs are its model's
 from tcblran_studies.tables import fmt, markdown_table
 
@@ -91,7 +91,7 @@ def write(out: str, command: str) -> tuple[dict, str]:
         summary = json.load(f)
     ratios = cell_ratios(summary)
     choice = choose(ratios, prediction_errors(out)) | {"command": command, "ratios": ratios}
-    ckpt_lib.write_json_atomic(os.path.join(out, f"{RESULTS}.json"), ckpt_lib.finite_json(choice))
+    atomic.write_json_atomic(os.path.join(out, f"{RESULTS}.json"), atomic.finite_json(choice))
     header = ["candidate", "score (geometric mean of ratio to EDMDc)", "cells better than EDMDc",
               "validation prediction error"]
     rows = [[n, choice["scores"][n], f"{choice['cells_better_than_edmdc'][n]} of {len(choice['cells'])}",
@@ -102,5 +102,5 @@ def write(out: str, command: str) -> tuple[dict, str]:
             f"(within {fmt(100 * MARGIN)} %: {', '.join(choice['within_margin'])}).\n\n"
             f"{markdown_table(header, rows)}\n\nPer cell, the ratio to EDMDc-MPC's median error relative to no "
             f"control (below 1: better than EDMDc):\n\n{cells}\n")
-    ckpt_lib.write_atomic(os.path.join(out, f"{RESULTS}.md"), text)
+    atomic.write_atomic(os.path.join(out, f"{RESULTS}.md"), text)
     return choice, text

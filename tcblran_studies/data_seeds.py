@@ -19,7 +19,7 @@ import os
 
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import run as run_lib
 from tcblran_jax.loading import from_run, read_results
 from tcblran_studies import ablation, report
@@ -157,7 +157,7 @@ def report_text(table: dict) -> str:
 def write_report(out: str, grids, runs: dict, *, allowed_targets=(), log=print) -> str:
     """Summarize `runs` (from `collect(grids)`) into `out.json` and `out.md`; the markdown."""
     table = summarize(runs, allowed_targets=allowed_targets, log=log)
-    ckpt_lib.write_json_atomic(out + ".json", {"grids": list(grids), "table": table})
+    atomic.write_json_atomic(out + ".json", {"grids": list(grids), "table": table})
     text = report_text(table)
-    ckpt_lib.write_atomic(out + ".md", text)
+    atomic.write_atomic(out + ".md", text)
     return text

@@ -26,7 +26,7 @@ import sys
 
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax.config import ConfigError
 from tcblran_studies import report
 from tcblran_studies.tables import fmt, markdown_table
@@ -181,14 +181,14 @@ def record_choice(out: str, chosen: dict) -> None:
     path = os.path.join(folder, CHOICE)
     want = {system: list(overrides) for system, overrides in chosen.items()}
     if os.path.exists(path):
-        have = ckpt_lib.read_json(path)
+        have = atomic.read_json(path)
         changed = sorted(s for s in want if s in have and have[s] != want[s])
         if changed:
             raise ConfigError(f"{path} records another chosen configuration for {changed}; move {folder} away to "
                               "report the new choice")
         want = have | want
     os.makedirs(folder, exist_ok=True)
-    ckpt_lib.write_json_atomic(path, want)
+    atomic.write_json_atomic(path, want)
 
 
 def _finite(x: float) -> float | None:
@@ -272,12 +272,12 @@ def write(out: str, choice: dict, scores: dict, table: dict, command: str, selec
     result = {"command": command, "select_seeds": list(select), "report_seeds": list(report_seeds),
               "regimes": {k: list(v) for k, v in REGIMES.items()}, "margin": MARGIN, "selection": scores,
               "choice": choice, "report": table, "wins": won}
-    ckpt_lib.write_json_atomic(os.path.join(out, PROTOCOL + ".json"), ckpt_lib.finite_json(result))
+    atomic.write_json_atomic(os.path.join(out, PROTOCOL + ".json"), atomic.finite_json(result))
     parts = [f"`{command}`", selection_text(scores, choice)]
     if table:
         parts += [report_text(table)] + [
             f"Cells where the chosen configuration's ensemble beats each rival ({stat} over data seeds, wins-losses): "
             + ", ".join(f"{n} {w['wins']}-{w['losses']}" for n, w in won[stat].items()) for stat in won]
     text = "\n\n".join(parts)
-    ckpt_lib.write_atomic(os.path.join(out, PROTOCOL + ".md"), text + "\n")
+    atomic.write_atomic(os.path.join(out, PROTOCOL + ".md"), text + "\n")
     return text

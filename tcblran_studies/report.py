@@ -11,7 +11,7 @@ import time
 import numpy as np
 from hydra.experimental.callback import Callback
 
-from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import run as run_lib
 from tcblran_jax.cli import invocation, refuse_bad_input
 from tcblran_jax.config import ConfigError
@@ -168,14 +168,14 @@ def write_report(out_dir: str, *, wall_s: float | None = None, command: str = ""
     train_s = float(sum(train_seconds(r["run_dir"]) for r in runs.values()))
     summary = {"command": command, "wall_s": wall_s, "train_s": train_s, "machine": machine(), "table": table,
                "figures": [os.path.relpath(p, out_dir) for p in fig_paths]}
-    ckpt_lib.write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
+    atomic.write_json_atomic(os.path.join(out_dir, "summary.json"), summary)
     md = ["# Reproduction summary\n", f"Command: `{command}`  ", f"Machine: {summary['machine']}  ",
           f"Wall time of this command: {fmt(wall_s)} s (runs it found finished are only re-evaluated); "
           f"training behind the runs, summed: {fmt(train_s)} s\n",
           "Time-averaged relative error over the evaluation ICs x seeds, `mean / median (± std of the seed means)`;",
           "seeds that diverged in training are excluded and counted.\n", summary_table(table), ""]
     text = "\n".join(md) + "\n"
-    ckpt_lib.write_atomic(os.path.join(out_dir, "summary.md"), text)
+    atomic.write_atomic(os.path.join(out_dir, "summary.md"), text)
     return summary, text
 
 

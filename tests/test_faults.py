@@ -219,7 +219,7 @@ def test_rerunning_a_finished_run_keeps_its_training_time(reference_run, tmp_pat
 
 
 def test_read_json_is_empty_for_a_missing_or_torn_file(tmp_path):
-    from tcblran_jax.checkpoint import read_json, write_json_atomic
+    from tcblran_jax.atomic import read_json, write_json_atomic
 
     write_json_atomic(str(tmp_path / "ok.json"), {"train_s": 1.5})
     (tmp_path / "torn.json").write_text('{"train_s": 1.')
@@ -322,15 +322,14 @@ def test_28_09_a_file_size_limit_on_a_checkpoint_or_a_result_file_is_one_line_an
                                                                                                      capsys):
     import resource
 
-    from tcblran_jax import checkpoint as ckpt_lib
-    from tcblran_jax import failures
+    from tcblran_jax import atomic, failures
 
     soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
     ckpts = Checkpoints(str(tmp_path / "checkpoints"))
     resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, hard))  # Python ignores SIGXFSZ: writes fail with EFBIG
     try:
         with pytest.raises(failures.WriteFailed, match=r"cannot write .*results.json: File too large; free space"):
-            ckpt_lib.write_json_atomic(str(tmp_path / "results.json"), {"y": list(range(10_000))})
+            atomic.write_json_atomic(str(tmp_path / "results.json"), {"y": list(range(10_000))})
         ckpts.save(1, {"w": np.random.default_rng(0).normal(size=20_000)}, {"epoch": 1})
         with pytest.raises(failures.WriteFailed, match=r"cannot write a checkpoint in .*checkpoints: File too large") as err:
             ckpts.wait()
@@ -355,16 +354,16 @@ def test_28_10_a_killed_writers_temporary_file_is_removed_by_the_next_write(tmp_
     import subprocess
     import sys
 
-    from tcblran_jax import checkpoint as ckpt_lib
+    from tcblran_jax import atomic
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    host = ckpt_lib._host()
+    host = atomic._host()
     stale, live, other = (tmp_path / f".tmp-{dead.pid}@{host}-abcout.npz", tmp_path / f".tmp-{os.getpid()}@{host}-abcout.npz",
                           tmp_path / f".tmp-{dead.pid}@{host}-abcother.npz")
     for path in (stale, live, other):
         path.write_bytes(b"partial")
-    ckpt_lib.write_bytes_atomic(str(tmp_path / "out.npz"), b"whole")
+    atomic.write_bytes_atomic(str(tmp_path / "out.npz"), b"whole")
     assert sorted(os.listdir(tmp_path)) == sorted([live.name, other.name, "out.npz"])
     assert (tmp_path / "out.npz").read_bytes() == b"whole"
 

@@ -14,6 +14,7 @@ import pytest
 from tcblran_jax import averaging
 from tcblran_jax import windows as windows_lib
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import config as config_lib
 from tcblran_jax import data as data_lib
 from tcblran_jax import run as run_lib
@@ -270,7 +271,7 @@ def test_a_run_checkpoints_at_most_so_often(tmp_path, min_s, epochs):
     cfg = config_lib.to_config({"train": {"seeds": 1, "epochs": 10}, "model": {"hidden": 8}, "peers": [],
                                 "run": {"log_every": 5, "checkpoint_every": 5, "checkpoint_min_s": min_s}})
     run_lib.train_and_evaluate(cfg, str(tmp_path))
-    timing = ckpt_lib.read_json(str(tmp_path / "timing.json"))
+    timing = atomic.read_json(str(tmp_path / "timing.json"))
     ckpts = ckpt_lib.Checkpoints(str(tmp_path / "checkpoints"), read_only=True)
     assert (timing["checkpoints"], ckpts.all_epochs()) == (len(epochs), epochs)
     ckpts.close()

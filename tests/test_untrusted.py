@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tcblran_jax import checkpoint as ckpt_lib
+from tcblran_jax import atomic
 from tcblran_jax import claim as claim_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import evaluate as eval_lib
@@ -372,7 +373,7 @@ def test_13_file_system_refusals_are_one_line_exit_2(capsys):
 def test_14_result_files_follow_the_umask(tmp_path):
     old = os.umask(0o027)
     try:
-        ckpt_lib.write_json_atomic(str(tmp_path / "r.json"), {"a": 1})
+        atomic.write_json_atomic(str(tmp_path / "r.json"), {"a": 1})
     finally:
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "r.json").stat().st_mode) == 0o640

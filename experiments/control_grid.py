@@ -22,8 +22,8 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from experiments.control import ControlSettings, setting
-from tcblran_jax.config import ConfigError
 from tcblran_jax.cli import ToolRun, check_choices, invocation, one_line_config_errors, refuse_bad_input
+from tcblran_jax.config import ConfigError
 from tcblran_studies import control_grid
 from tcblran_studies.grid import MODELS, NOISES, SYSTEMS
 from tcblran_studies.machine import usable_cores

@@ -16,8 +16,8 @@ import os
 import shutil
 from typing import Callable
 
-from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import atomic
+from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.folder import BOOKKEEPING, MANIFEST
 from tcblran_jax.loading import RESULTS

@@ -21,8 +21,8 @@ import socket
 
 import filelock
 
-from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import atomic
+from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax.config import ConfigError
 from tcblran_jax.loading import RESULTS
 

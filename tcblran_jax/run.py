@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from omegaconf import OmegaConf
 
-from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import atomic
+from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import chunks as chunks_lib
 from tcblran_jax import claim as claim_lib
 from tcblran_jax import config as config_lib
@@ -302,7 +302,7 @@ def _train_and_evaluate(cfg: config_lib.Config, out_dir: str, digest: str | None
         with clock.phase("figures"):
             figures(results, out_dir)
     atomic.write_json_atomic(os.path.join(out_dir, TIMING), clock.timing() | train_info
-                               | {"backend": jax.default_backend()})
+                             | {"backend": jax.default_backend()})
     atomic.write_json_atomic(os.path.join(out_dir, RESULTS), results)  # last: the run is complete
     loggers_lib.log_results(cfg.run.loggers, out_dir, results, results["config"], str(cfg.run.wandb_mode))
     if failed is not None:

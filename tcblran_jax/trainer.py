@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import atomic
+from tcblran_jax import checkpoint as ckpt_lib
 from tcblran_jax import chunks as chunks_lib
 from tcblran_jax import config as config_lib
 from tcblran_jax import devices as devices_lib

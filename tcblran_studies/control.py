@@ -191,9 +191,10 @@ def study(run_dir: str, setting: Setting, allowed_targets=()) -> dict:
 
 def setting_fields(setting: Setting) -> dict:
     """What a study records of its setting, beside the choice's record: the task, the controller,
-    the measurement noise and the split."""
+    the measurement noise, the split and the sizes asked for (None: all)."""
     return {"task": str(setting.task), "mpc": dataclasses.asdict(setting.mpc), "snr_db": setting.snr_db,
-            "split": str(setting.split)}
+            "split": str(setting.split),
+            "asked": {"num_ics": setting.num_ics, "steps": setting.steps, "seeds": setting.seeds}}
 
 
 def run_controller(setting: Setting, prob: Problem, predictor, free_error) -> tuple[np.ndarray, dict]:

@@ -65,10 +65,12 @@ def setting_record(setting: study_lib.Setting) -> dict:
 
 
 def recorded_setting(study: dict) -> dict:
-    """`setting_record`'s fields as a finished study recorded them."""
+    """`setting_record`'s fields as a finished study recorded them (without `asked` where a study
+    made before the sizes were recorded has none)."""
     choice = study.get("choice")
+    asked = {"asked": study["asked"]} if "asked" in study else {}
     return {"task": study["task"], "mpc": study["mpc"], "snr_db": study.get("snr_db"),
-            "split": study.get("split", "test"),
+            "split": study.get("split", "test"), **asked,
             "choice": None if choice is None else {"blend": choice["blend"], "ics": choice["ics"]}}
 
 
@@ -82,7 +84,10 @@ def check_existing(out: str, regime: str, task: str, run_dirs_: list[str], make_
             continue
         with open(path) as f:
             got = recorded_setting(json.load(f))
-        differ = _first_difference(got, setting_record(setting))
+        want = setting_record(setting)
+        if "asked" not in got:  # its sizes (initial states, steps, seeds) cannot be compared
+            del want["asked"]
+        differ = _first_difference(got, want)
         if differ is not None:
             key, was, asked = differ
             raise ConfigError(f"{path} was made with {key}={was}, this command asks {asked}: give another out= (a "

@@ -199,10 +199,20 @@ def test_the_grid_refuses_to_reuse_a_study_made_with_other_settings_before_train
     control_grid.check_existing(str(tmp_path), "paper", "track", [str(run)],
                                 grid_command.settings_maker(command.ControlSettings(horizon=7)))  # the same: reused
     monkeypatch.setattr(grid_command, "train", lambda *a: pytest.fail("trained before refusing"))
-    for control, needle in [({"horizon": 5}, "mpc.horizon=7, this command asks 5"), ({"horizon": 7, "split": "validation"}, "split=test")]:
+    for control, needle in [({"horizon": 5}, "mpc.horizon=7, this command asks 5"), ({"horizon": 7, "split": "validation"}, "split=test"),
+                            ({"horizon": 7, "num_ics": 10}, "asked.num_ics=None, this command asks 10"),
+                            ({"horizon": 7, "seeds": 3}, "asked.seeds=None, this command asks 3")]:
         cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig),
                               {"out": str(tmp_path), "systems": ["pendulum"], "noises": ["clean"], "regimes": ["paper"],
                                "tasks": ["track"], "control": control})
         with pytest.raises(ConfigError, match=needle):
             grid_command.run(cfg)
     assert sorted(p.name for p in study.iterdir()) == [control_report.RESULTS]  # nothing written or removed
+    # a study made before the sizes were recorded: they cannot be compared, the rest still is
+    (study / control_report.RESULTS).write_text(json.dumps({k: v for k, v in control_grid.setting_record(made).items()
+                                                            if k != "asked"}))
+    control_grid.check_existing(str(tmp_path), "paper", "track", [str(run)],
+                                grid_command.settings_maker(command.ControlSettings(horizon=7, num_ics=10)))
+    with pytest.raises(ConfigError, match="mpc.horizon=7, this command asks 5"):
+        control_grid.check_existing(str(tmp_path), "paper", "track", [str(run)],
+                                    grid_command.settings_maker(command.ControlSettings(horizon=5)))

@@ -131,21 +131,51 @@ def run_studies(out: str, regime: str, tasks, run_dirs_: list[str], make_setting
 def pending_studies(out: str, regime: str, tasks, run_dirs_: list[str], make_setting) -> list[tuple]:
     """`(regime, run_dir, setting, target)` of each study still to make. The oracle and the classical
     peers depend only on the training data, so they run in the first study of each group of runs
-    trained on the same data, not in every one. A finished study is reused where its settings are
-    these (`check_existing`)."""
+    trained on the same data, not in every one, and not at all where a finished study of the group
+    ran them (`anchored_data`). A finished study is reused where its settings are these
+    (`check_existing`)."""
     todo = []
     for task in tasks:
         check_existing(out, regime, task, run_dirs_, make_setting)
-        anchored = set()
+        anchored = anchored_data(out, regime, task, run_dirs_, make_setting)
         for run_dir in run_dirs_:
             cfg = read_results(run_dir)["config"]
-            data = json.dumps([cfg[k] for k in DATA_SECTIONS], sort_keys=True)
+            data = data_key(cfg)
             setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=data not in anchored)
             anchored.add(data)
             target = setting_dir(out, regime, run_dir, setting)
             if not os.path.isfile(os.path.join(target, control_report.RESULTS)):
                 todo.append((regime, run_dir, setting, target))
     return todo
+
+
+def data_key(cfg: dict) -> str:
+    """What a run's recorded config says of its training data (`DATA_SECTIONS`), as one string."""
+    return json.dumps([cfg[k] for k in DATA_SECTIONS], sort_keys=True)
+
+
+def anchored_data(out: str, regime: str, task: str, run_dirs_: list[str], make_setting) -> set[str]:
+    """The training data (`data_key`) whose oracle and classical peers a finished study of these runs
+    already ran on `task` with this command's settings, the choice aside (they do not depend on it):
+    a plain study serves the chosen ones, and the other way round. Only studies that recorded the
+    sizes they were asked for count, so that their initial states and steps are this command's."""
+    done = set()
+    for run_dir in run_dirs_:
+        cfg = read_results(run_dir)["config"]
+        want = _without_choice(setting_record(make_setting(task, float(cfg["system"]["u_max"]))))
+        for chosen in (False, True):
+            path = os.path.join(study_dir(out, regime, run_dir, task, chosen), control_report.RESULTS)
+            if not os.path.isfile(path):
+                continue
+            with open(path) as f:
+                study = json.load(f)
+            if study.get("anchors") and "asked" in study and _without_choice(recorded_setting(study)) == want:
+                done.add(data_key(cfg))
+    return done
+
+
+def _without_choice(record: dict) -> dict:
+    return {k: v for k, v in record.items() if k != "choice"}
 
 
 def study_into(regime: str, run_dir: str, setting: study_lib.Setting, target: str) -> str:

@@ -187,6 +187,32 @@ def test_the_chosen_controller_is_its_seeds_best_candidate_on_the_validation_sta
             np.testing.assert_allclose(np.asarray(got[s]), np.asarray(want), rtol=1e-5, atol=1e-6)
 
 
+def test_the_grid_runs_the_anchors_once_per_training_data_across_its_commands(tmp_path):
+    config = {"system": {"name": "pendulum", "u_max": 0.5}, "noise": {"name": "clean"}, "data": {"seed": 0}}
+    runs = []
+    for name, data in (("a", config["data"]), ("b", config["data"]), ("c", {"seed": 1})):
+        run = tmp_path / "paper" / "runs" / name
+        run.mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps({"config": config | {"data": data}, "data": {}}))
+        runs.append(str(run))
+    plain = grid_command.settings_maker(command.ControlSettings(horizon=7))
+    chosen = grid_command.settings_maker(command.ControlSettings(horizon=7, choose=True))
+
+    def anchors(make):
+        return {os.path.basename(run): s.anchors for _, run, s, _ in
+                control_grid.pending_studies(str(tmp_path), "paper", ["track"], runs, make)}
+
+    assert anchors(chosen) == {"a": True, "b": False, "c": True}  # once per training data (a and b share theirs)
+    study = pathlib.Path(control_grid.study_dir(str(tmp_path), "paper", runs[1], "track"))  # b's plain study ran them
+    study.mkdir(parents=True)
+    record = control_grid.setting_record(plain("track", 0.5)) | {"anchors": True}
+    (study / control_report.RESULTS).write_text(json.dumps(record))
+    assert anchors(chosen) == {"a": False, "b": False, "c": True}  # the chosen studies of a and b need not
+    for other in ({"asked": record["asked"] | {"num_ics": 10}}, {"anchors": False}, {"asked": None}):
+        (study / control_report.RESULTS).write_text(json.dumps({k: v for k, v in (record | other).items() if v is not None}))
+        assert anchors(chosen) == {"a": True, "b": False, "c": True}, other  # other states, none run, sizes unknown
+
+
 def test_the_grid_refuses_to_reuse_a_study_made_with_other_settings_before_training(tmp_path, monkeypatch):
     run = tmp_path / "paper" / "runs" / "r"
     run.mkdir(parents=True)

@@ -35,7 +35,7 @@ def write_bytes_atomic(path: str, data: bytes) -> None:
     try:
         os.makedirs(directory, exist_ok=True)
         remove_stale_temporaries(directory, name)
-        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f"{_TMP}{os.getpid()}@{_host()}-", suffix=name)
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f"{TEMPORARY}{os.getpid()}@{_host()}-", suffix=name)
     except OSError as err:
         raise storage_failure(err, path) from None
     try:
@@ -53,8 +53,8 @@ def write_bytes_atomic(path: str, data: bytes) -> None:
         raise
 
 
-_TMP = ".tmp-"
-_WRITER = re.compile(r"\.tmp-(\d+)@([^-/]+)-")
+TEMPORARY = ".tmp-"  # how the temporary files begin (they end with the file's name)
+_WRITER = re.compile(re.escape(TEMPORARY) + r"(\d+)@([^-/]+)-")
 
 
 def _host() -> str:

@@ -22,7 +22,6 @@ from tcblran_jax.config import ConfigError
 from tcblran_jax.folder import BOOKKEEPING, MANIFEST
 from tcblran_jax.loading import RESULTS
 
-TEMPORARY = ".tmp-"  # how atomic.write_bytes_atomic's temporary files begin (they end with the file's name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +73,7 @@ class Claim:
             return Takeover(self.out_dir, _removable(self.out_dir, ours), self.writes)
         _check_no_clash(self.out_dir, self.writes, ours)
         self._check_finished(ours)
-        kept = tuple(name for name in ours if not name.startswith(TEMPORARY))
+        kept = tuple(name for name in ours if not name.startswith(atomic.TEMPORARY))
         return Takeover(self.out_dir, (), kept + self.writes)
 
     def project_entries(self) -> set[str]:
@@ -85,7 +84,7 @@ class Claim:
         if listed is None:
             listed = self.may_write if _verified(self.out_dir, self.is_project_record) else ()
         present = os.listdir(self.out_dir)
-        names = set(listed) | {n for n in present if n.startswith(TEMPORARY) and n.endswith(tuple(listed))}
+        names = set(listed) | {n for n in present if n.startswith(atomic.TEMPORARY) and n.endswith(tuple(listed))}
         return {n for n in names if n in present and not os.path.islink(os.path.join(self.out_dir, n))}
 
     def _check_finished(self, ours: set[str]) -> None:

@@ -135,11 +135,11 @@ def pending_studies(out: str, regime: str, tasks, run_dirs_: list[str], make_set
     ran them (`anchored_data`). A finished study is reused where its settings are these
     (`check_existing`)."""
     todo = []
+    configs = {run_dir: read_results(run_dir)["config"] for run_dir in run_dirs_}
     for task in tasks:
         check_existing(out, regime, task, run_dirs_, make_setting)
-        anchored = anchored_data(out, regime, task, run_dirs_, make_setting)
-        for run_dir in run_dirs_:
-            cfg = read_results(run_dir)["config"]
+        anchored = anchored_data(out, regime, task, configs, make_setting)
+        for run_dir, cfg in configs.items():
             data = data_key(cfg)
             setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=data not in anchored)
             anchored.add(data)
@@ -154,14 +154,14 @@ def data_key(cfg: dict) -> str:
     return json.dumps([cfg[k] for k in DATA_SECTIONS], sort_keys=True)
 
 
-def anchored_data(out: str, regime: str, task: str, run_dirs_: list[str], make_setting) -> set[str]:
+def anchored_data(out: str, regime: str, task: str, configs: dict[str, dict], make_setting) -> set[str]:
     """The training data (`data_key`) whose oracle and classical peers a finished study of these runs
-    already ran on `task` with this command's settings, the choice aside (they do not depend on it):
-    a plain study serves the chosen ones, and the other way round. Only studies that recorded the
-    sizes they were asked for count, so that their initial states and steps are this command's."""
+    (`{run_dir: recorded config}`) already ran on `task` with this command's settings, the choice
+    aside (they do not depend on it): a plain study serves the chosen ones, and the other way round.
+    Only studies that recorded the sizes they were asked for count, so that their initial states and
+    steps are this command's."""
     done = set()
-    for run_dir in run_dirs_:
-        cfg = read_results(run_dir)["config"]
+    for run_dir, cfg in configs.items():
         want = _without_choice(setting_record(make_setting(task, float(cfg["system"]["u_max"]))))
         for chosen in (False, True):
             path = os.path.join(study_dir(out, regime, run_dir, task, chosen), control_report.RESULTS)

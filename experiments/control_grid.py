@@ -6,6 +6,9 @@ run `experiments.control`'s study on each run for both tasks, and write one summ
 
 Everything resumes: trained runs and finished studies are reused. `control.*` values are those of
 `experiments.control`; `train_overrides=[...]` go to the training sweep (`experiments.reproduce`).
+`study=[classical_ft,...]` studies only the runs of those controllers (`model.name` or
+`experiment`); the other runs' finished studies still spare the oracle and the classical peers,
+so two grids can share one folder and run them once.
 """
 
 import experiments  # noqa: F401  (host devices, before JAX starts)
@@ -42,6 +45,7 @@ class ControlGridConfig:
     models: list[str] = dataclasses.field(default_factory=lambda: list(MODELS))  # conf/model options to train
     variants: list[str] = dataclasses.field(default_factory=list)  # conf/experiment variants, each on model=tcblran
     pick: list[str] = dataclasses.field(default_factory=list)  # per cell, `picked`: of these variants' chosen controllers, the one its validation loops favour
+    study: list[str] = dataclasses.field(default_factory=list)  # only the runs whose model.name or experiment is one of these (empty: every run found)
     train: bool = True  # false: study only the runs that are already trained
     jobs: Optional[int] = None  # studies at once, each in its own process (None: one per usable core; 1: this process)
     train_overrides: list[str] = dataclasses.field(default_factory=list)  # for experiments.reproduce
@@ -73,6 +77,20 @@ def train(cfg, regime: str) -> None:
             sys.exit(rc)
 
 
+def check_study_names(cfg, variants) -> None:
+    """Refuse, in one line, a `study` name that no run could answer to: neither a model, nor a
+    variant, nor the `model.name` or `experiment` of a run already in `out`."""
+    if not cfg.study:
+        return
+    known = {*MODELS, *variants} | {name for regime in control_grid.REGIMES
+                                    for run in control_grid.run_configs(cfg.out, regime).values()
+                                    for name in control_grid.run_names(run)}
+    unknown = [name for name in cfg.study if name not in known]
+    if unknown:
+        raise ConfigError(f"study={unknown}: no model, variant or run in {cfg.out} has that name; expected some of "
+                          f"{sorted(known)}")
+
+
 def run(cfg) -> str:
     """The command: train what is missing, study every run, write the summary; its Markdown."""
     variants = sorted(f[: -len(".yaml")] for f in os.listdir(os.path.join(experiments.CONF_DIR, "experiment")))
@@ -81,8 +99,9 @@ def run(cfg) -> str:
         raise ConfigError(f"jobs={cfg.jobs} must be >= 1 (studies at once), or null for one per usable core")
     make_setting = settings_maker(OmegaConf.to_object(cfg.control))
     make_setting(control_grid.TASKS[0], 1.0)  # bad control values are refused before any training
+    check_study_names(cfg, variants)
     for regime in cfg.regimes:  # a finished study made with other settings is refused before any training
-        runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises))
+        runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises), list(cfg.study))
         for task in cfg.tasks:
             control_grid.check_existing(cfg.out, regime, task, runs, make_setting)
     command = invocation("experiments.control_grid")
@@ -90,7 +109,7 @@ def run(cfg) -> str:
     for regime in cfg.regimes:
         if cfg.train:
             train(cfg, regime)
-        runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises))
+        runs = control_grid.run_dirs(cfg.out, regime, list(cfg.systems), list(cfg.noises), list(cfg.study))
         control_grid.run_studies(cfg.out, regime, list(cfg.tasks), runs, make_setting, jobs=cfg.jobs or usable_cores())
     return control_grid.write_summary(cfg.out, command, time.perf_counter() - t0, list(cfg.pick))[1]
 

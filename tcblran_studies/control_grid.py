@@ -37,14 +37,23 @@ ANCHORS = ("oracle", "edmdc", "bilinear_edmd")  # the upper bound and the classi
 PICKED = "picked"  # the controller `pick` picks per cell among chosen controllers
 
 
-def run_dirs(out: str, regime: str, systems, noises) -> list[str]:
-    """The finished runs of `regime` for the given systems and noise levels."""
-    found = []
-    for path in sorted(glob.glob(os.path.join(out, regime, "runs", "*", "results.json"))):
-        cfg = read_results(os.path.dirname(path))["config"]
-        if cfg["system"]["name"] in systems and cfg["noise"]["name"] in noises:
-            found.append(os.path.dirname(path))
-    return found
+def run_configs(out: str, regime: str) -> dict[str, dict]:
+    """`{run_dir: recorded config}` of every finished run of `regime`."""
+    return {os.path.dirname(path): read_results(os.path.dirname(path))["config"]
+            for path in sorted(glob.glob(os.path.join(out, regime, "runs", "*", "results.json")))}
+
+
+def run_names(cfg: dict) -> set[str]:
+    """The names a run answers to in `study=`: its controller (`model.name`) and its variant (`experiment`)."""
+    return {cfg["model"]["name"], *([cfg["experiment"]] if cfg.get("experiment") else [])}
+
+
+def run_dirs(out: str, regime: str, systems, noises, names=()) -> list[str]:
+    """The finished runs of `regime` for the given systems and noise levels (and, where `names` is
+    not empty, only those that answer to one of them: `run_names`)."""
+    return [run_dir for run_dir, cfg in run_configs(out, regime).items()
+            if cfg["system"]["name"] in systems and cfg["noise"]["name"] in noises
+            and (not names or run_names(cfg) & set(names))]
 
 
 def study_dir(out: str, regime: str, run_dir: str, task: str, chosen: bool = False) -> str:
@@ -132,13 +141,14 @@ def pending_studies(out: str, regime: str, tasks, run_dirs_: list[str], make_set
     """`(regime, run_dir, setting, target)` of each study still to make. The oracle and the classical
     peers depend only on the training data, so they run in the first study of each group of runs
     trained on the same data, not in every one, and not at all where a finished study of the group
-    ran them (`anchored_data`). A finished study is reused where its settings are these
-    (`check_existing`)."""
+    ran them (`anchored_data`), whether this command studies that run or not. A finished study is
+    reused where its settings are these (`check_existing`)."""
     todo = []
-    configs = {run_dir: read_results(run_dir)["config"] for run_dir in run_dirs_}
+    every_run = run_configs(out, regime)
+    configs = {run_dir: every_run.get(run_dir) or read_results(run_dir)["config"] for run_dir in run_dirs_}
     for task in tasks:
         check_existing(out, regime, task, run_dirs_, make_setting)
-        anchored = anchored_data(out, regime, task, configs, make_setting)
+        anchored = anchored_data(out, regime, task, every_run | configs, make_setting)
         for run_dir, cfg in configs.items():
             data = data_key(cfg)
             setting = dataclasses.replace(make_setting(task, float(cfg["system"]["u_max"])), anchors=data not in anchored)

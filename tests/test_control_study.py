@@ -211,6 +211,29 @@ def test_the_grid_runs_the_anchors_once_per_training_data_across_its_commands(tm
     for other in ({"asked": record["asked"] | {"num_ics": 10}}, {"anchors": False}, {"asked": None}):
         (study / control_report.RESULTS).write_text(json.dumps({k: v for k, v in (record | other).items() if v is not None}))
         assert anchors(chosen) == {"a": True, "b": False, "c": True}, other  # other states, none run, sizes unknown
+    (study / control_report.RESULTS).write_text(json.dumps(record))
+    assert {os.path.basename(run): s.anchors for _, run, s, _ in  # b's study serves a command that studies only a
+            control_grid.pending_studies(str(tmp_path), "paper", ["track"], runs[:1], chosen)} == {"a": False}
+
+
+def test_the_grid_studies_only_the_runs_it_is_told_to(tmp_path, monkeypatch):
+    base = {"system": {"name": "pendulum", "u_max": 0.5}, "noise": {"name": "clean"}}
+    for name, model, experiment in (("p", "blran", None), ("q", "tcblran", "ema"), ("r", "classical_ft", "classical_ft")):
+        run = tmp_path / "paper" / "runs" / name
+        run.mkdir(parents=True)
+        config = base | {"model": {"name": model}, "experiment": experiment}
+        (run / "results.json").write_text(json.dumps({"config": config, "data": {}}))
+
+    def studied(*names):
+        return [os.path.basename(r) for r in control_grid.run_dirs(str(tmp_path), "paper", ["pendulum"], ["clean"], names)]
+
+    assert studied() == ["p", "q", "r"]  # every run, a user's own models' too
+    assert studied("classical_ft") == ["r"] and studied("ema") == ["q"] and studied("tcblran", "blran") == ["p", "q"]
+    monkeypatch.setattr(grid_command, "train", lambda *a: pytest.fail("trained before refusing"))
+    cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig),
+                          {"out": str(tmp_path), "regimes": ["paper"], "study": ["classical_fd"]})
+    with pytest.raises(ConfigError, match=r"study=\['classical_fd'\]: no model, variant or run in"):
+        grid_command.run(cfg)
 
 
 def test_the_grid_refuses_to_reuse_a_study_made_with_other_settings_before_training(tmp_path, monkeypatch):

@@ -92,7 +92,8 @@ def check_study_names(cfg, variants) -> None:
 
 
 def run(cfg) -> str:
-    """The command: train what is missing, study every run, write the summary; its Markdown."""
+    """The command: train what is missing, study every run (those `study` names, where given),
+    write the summary; its Markdown."""
     variants = sorted(f[: -len(".yaml")] for f in os.listdir(os.path.join(experiments.CONF_DIR, "experiment")))
     check_choices(cfg, _CHOICES | {"variants": variants, "pick": variants}, may_be_empty=("models", "variants", "pick"))
     if cfg.jobs is not None and cfg.jobs < 1:

@@ -44,8 +44,11 @@ def run_configs(out: str, regime: str) -> dict[str, dict]:
 
 
 def run_names(cfg: dict) -> set[str]:
-    """The names a run answers to in `study=`: its controller (`model.name`) and its variant (`experiment`)."""
-    return {cfg["model"]["name"], *([cfg["experiment"]] if cfg.get("experiment") else [])}
+    """The names a run answers to in `study=`: its controller (`model.name`) and its variant
+    (`experiment`), where its recorded config has them."""
+    model = cfg.get("model")
+    names = (model.get("name") if isinstance(model, dict) else None, cfg.get("experiment"))
+    return {name for name in names if isinstance(name, str)}
 
 
 def run_dirs(out: str, regime: str, systems, noises, names=()) -> list[str]:

@@ -223,11 +223,13 @@ def test_the_grid_studies_only_the_runs_it_is_told_to(tmp_path, monkeypatch):
         run.mkdir(parents=True)
         config = base | {"model": {"name": model}, "experiment": experiment}
         (run / "results.json").write_text(json.dumps({"config": config, "data": {}}))
+    (tmp_path / "paper" / "runs" / "s").mkdir()  # a run whose recorded config names no model: no name to answer to
+    (tmp_path / "paper" / "runs" / "s" / "results.json").write_text(json.dumps({"config": base | {"model": [1]}, "data": {}}))
 
     def studied(*names):
         return [os.path.basename(r) for r in control_grid.run_dirs(str(tmp_path), "paper", ["pendulum"], ["clean"], names)]
 
-    assert studied() == ["p", "q", "r"]  # every run, a user's own models' too
+    assert studied() == ["p", "q", "r", "s"]  # every run, a user's own models' too
     assert studied("classical_ft") == ["r"] and studied("ema") == ["q"] and studied("tcblran", "blran") == ["p", "q"]
     monkeypatch.setattr(grid_command, "train", lambda *a: pytest.fail("trained before refusing"))
     cfg = OmegaConf.merge(OmegaConf.structured(grid_command.ControlGridConfig),

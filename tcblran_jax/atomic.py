@@ -16,6 +16,8 @@ from tcblran_jax.failures import WriteFailed
 
 STORAGE_ERRORS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EIO}  # the storage, not the input
 WHAT_TO_DO = "free space (or raise the file-size or quota limit) and run again; a run resumes with run.resume=true"
+TEMPORARY = ".tmp-"  # how the temporary files begin (they end with the file's name)
+_WRITER = re.compile(re.escape(TEMPORARY) + r"(\d+)@([^-/]+)-")
 
 
 def write_atomic(path: str, text: str) -> None:
@@ -51,10 +53,6 @@ def write_bytes_atomic(path: str, data: bytes) -> None:
         if isinstance(err, OSError):
             raise storage_failure(err, path) from None
         raise
-
-
-TEMPORARY = ".tmp-"  # how the temporary files begin (they end with the file's name)
-_WRITER = re.compile(re.escape(TEMPORARY) + r"(\d+)@([^-/]+)-")
 
 
 def _host() -> str:

@@ -23,7 +23,6 @@ from tcblran_jax.folder import BOOKKEEPING, MANIFEST
 from tcblran_jax.loading import RESULTS
 
 
-
 @dataclasses.dataclass(frozen=True)
 class Takeover:
     """What taking a checked folder does: remove an earlier run's entries, record this run's."""

@@ -178,10 +178,7 @@ def anchored_data(out: str, regime: str, task: str, configs: dict[str, dict], ma
         want = _without_choice(setting_record(make_setting(task, float(cfg["system"]["u_max"]))))
         for chosen in (False, True):
             path = os.path.join(study_dir(out, regime, run_dir, task, chosen), control_report.RESULTS)
-            if not os.path.isfile(path):
-                continue
-            with open(path) as f:
-                study = json.load(f)
+            study = atomic.read_json(path)  # {} where there is no finished study
             if study.get("anchors") and "asked" in study and _without_choice(recorded_setting(study)) == want:
                 done.add(data_key(cfg))
     return done
